@@ -1,0 +1,123 @@
+"""The shared observation builder: LaserScan conventions, resampling by angle, history, state."""
+
+import math
+
+import numpy as np
+import pytest
+
+from hdlrm.runtime.model_meta import ScanSpec, StateSpec
+from hdlrm.runtime.observation import (
+    BatchScanHistory,
+    ScanBinner,
+    ScanHistory,
+    build_state,
+    clean_ranges,
+    scan_to_model,
+)
+
+SPEC = ScanSpec()
+
+
+def test_clean_ranges_follows_laserscan_conventions():
+    r = np.array([1.0, np.nan, np.inf, -np.inf, 0.0, 11.0, 0.1, 10.0], dtype=np.float32)
+    out, n_invalid = clean_ranges(r, 0.1, 10.0)
+    assert out[0] == 1.0
+    assert np.isposinf(out[1]) and np.isposinf(out[2])  # NaN and +inf carry no obstacle
+    assert out[3] == pytest.approx(0.1)  # -inf: closer than range_min
+    assert np.isposinf(out[4]) and np.isposinf(out[5])  # out of [range_min, range_max]
+    assert out[6] == pytest.approx(0.1) and out[7] == pytest.approx(10.0)
+    assert n_invalid == 3  # NaN, 0.0, 11.0 (+inf is a legal 'no return')
+
+
+def test_binner_takes_minimum_per_bin_on_aligned_720_beams():
+    rng = np.random.default_rng(0)
+    r = rng.uniform(0.2, 9.0, 720).astype(np.float32)
+    b = ScanBinner(SPEC, 720, -math.pi, 2 * math.pi / 720)
+    np.testing.assert_allclose(b(r), r.reshape(180, 4).min(axis=1))
+
+
+def test_binner_batch_equals_single():
+    rng = np.random.default_rng(1)
+    r = rng.uniform(0.2, 9.0, (5, 720)).astype(np.float32)
+    b = ScanBinner(SPEC, 720, -math.pi, 2 * math.pi / 720)
+    np.testing.assert_array_equal(b(r), np.stack([b(x) for x in r]))
+
+
+def test_binner_resamples_other_layouts_by_angle():
+    # A 360-beam scan starting at 0 rad (many drivers) sees an obstacle at +90 deg.
+    n = 360
+    r = np.full(n, 8.0, dtype=np.float32)
+    r[90] = 1.5  # beam at +90 deg
+    b = ScanBinner(SPEC, n, 0.0, 2 * math.pi / n)
+    out = b(r)
+    centres = np.array(SPEC.bin_centres())
+    hit = np.argmin(out)
+    assert out[hit] == pytest.approx(1.5)
+    assert abs(centres[hit] - math.pi / 2) <= SPEC.bin_width
+
+
+def test_binner_coarser_sensor_fills_from_nearest_and_uncovered_reads_max():
+    # 90 beams over 270 deg: coarser than 180 bins, and the rear 90 deg is not covered.
+    n = 90
+    inc = math.radians(3.0)
+    r = np.full(n, 2.0, dtype=np.float32)
+    out = ScanBinner(SPEC, n, -math.radians(135), inc)(r)
+    centres = np.degrees(np.array(SPEC.bin_centres()))
+    front = np.abs(centres) < 130
+    rear = np.abs(centres) > 140
+    assert np.all(out[front] == pytest.approx(2.0))
+    assert np.all(out[rear] == pytest.approx(SPEC.range_max))
+
+
+def test_binner_rejects_bad_layout():
+    with pytest.raises(ValueError):
+        ScanBinner(SPEC, 720, -math.pi, 0.0)
+    with pytest.raises(ValueError):
+        ScanBinner(SPEC, 0, -math.pi, 0.01)
+
+
+def test_scan_to_model_normalises():
+    r = np.full(720, np.inf, dtype=np.float32)
+    r[0] = 2.0
+    frame, n_invalid = scan_to_model(r, ScanBinner(SPEC, 720, -math.pi, 2 * math.pi / 720), 0.1, 10.0)
+    assert frame.dtype == np.float32 and frame.shape == (180,)
+    assert frame[0] == pytest.approx(0.2) and frame[1] == pytest.approx(1.0)
+    assert n_invalid == 0
+
+
+def test_history_irregular_times_matches_batch_history_at_stride():
+    spec = ScanSpec(history=3, history_stride_s=0.1)
+    single = ScanHistory(spec)
+    batch = BatchScanHistory(spec, 1)
+    frames = [np.full(spec.beams, k, dtype=np.float32) for k in range(6)]
+    batch_out = batch.reset(frames[0][None])
+    single_out = single.push(0.0, frames[0])
+    np.testing.assert_array_equal(batch_out[0], single_out)
+    for k in range(1, 6):
+        np.testing.assert_array_equal(batch.push(frames[k][None])[0], single.push(0.1 * k, frames[k]))
+
+
+def test_history_at_sensor_rate_picks_frames_one_stride_apart():
+    spec = ScanSpec(history=3, history_stride_s=0.1)
+    h = ScanHistory(spec)
+    out = None
+    for k in range(12):  # 30 Hz
+        out = h.push(k / 30, np.full(spec.beams, k, dtype=np.float32))
+    assert list(out[:, 0]) == [11, 8, 5]
+
+
+def test_history_restarts_when_time_goes_backwards():
+    h = ScanHistory(ScanSpec(history=2))
+    h.push(5.0, np.ones(180, np.float32))
+    out = h.push(0.0, np.zeros(180, np.float32))
+    assert np.all(out == 0)
+
+
+def test_build_state_goal_in_robot_frame():
+    spec = StateSpec(goal_distance_max=10.0, v_max=0.8, omega_max=1.5)
+    s = build_state(1.0, 1.0, math.pi / 2, 1.0, 4.0, 0.4, -0.75, spec)  # goal straight ahead, 3 m
+    np.testing.assert_allclose(s, [0.3, 0.0, 1.0, 0.5, -0.5], atol=1e-6)
+    s = build_state(0.0, 0.0, 0.0, 0.0, -20.0, 0.0, 0.0, spec)  # goal to the right, beyond max distance
+    np.testing.assert_allclose(s, [1.0, -1.0, 0.0, 0.0, 0.0], atol=1e-6)
+    batch = build_state(np.zeros(4), np.zeros(4), np.zeros(4), np.ones(4), np.zeros(4), np.zeros(4), np.zeros(4), spec)
+    assert batch.shape == (4, 5) and batch.dtype == np.float32

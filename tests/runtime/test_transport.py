@@ -1,0 +1,204 @@
+"""Real Zenoh sessions on tcp/127.0.0.1 (multicast scouting off) in both key styles."""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+import time
+from collections.abc import Callable, Iterator
+
+import numpy as np
+import pytest
+import zenoh
+
+from hdlrm.runtime import messages as m
+from hdlrm.runtime.keys import Attachment
+from hdlrm.runtime.transport import Received, ZenohTransport, make_zenoh_config
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(cond: Callable[[], bool], timeout: float = 5.0) -> bool:
+    """Poll until cond() holds; the test then asserts on the state, never on the time taken."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.01)
+    return cond()
+
+
+def scan(i: int) -> m.LaserScan:
+    return m.LaserScan(m.Header(m.Time(i, 0), "laser"), -1.0, 1.0, 0.5, 0.0, 0.0, 0.25, 10.0,
+                       np.full(5, float(i), np.float32))
+
+
+@pytest.fixture(params=["bridge", "rmw_zenoh"])
+def pair(request: pytest.FixtureRequest) -> Iterator[tuple[ZenohTransport, ZenohTransport]]:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    a = ZenohTransport(listen=[ep], key_style=request.param, namespace="bot")
+    b = ZenohTransport(connect=[ep], key_style=request.param, namespace="bot")
+    try:
+        a.open()
+        b.open()
+        yield a, b
+    finally:
+        b.close()
+        a.close()
+
+
+def test_config_is_explicit_and_multicast_off() -> None:
+    cfg = make_zenoh_config(["tcp/127.0.0.1:7447"], ["tcp/127.0.0.1:7448"])
+    assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(cfg.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert json.loads(cfg.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7448"]
+    assert json.loads(make_zenoh_config().get_json("listen/endpoints")) == []
+    assert json.loads(make_zenoh_config(multicast=True).get_json("scouting/multicast/enabled")) is True
+    with pytest.raises(ValueError, match="endpoint"):
+        make_zenoh_config(["127.0.0.1:7447"])
+
+
+def test_deploy_config_file_loads() -> None:
+    cfg = make_zenoh_config(config_file="deploy/zenoh.json5")
+    assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(cfg.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
+    cfg = make_zenoh_config(connect=["tcp/127.0.0.1:9000"], config_file="deploy/zenoh.json5")
+    assert json.loads(cfg.get_json("connect/endpoints")) == ["tcp/127.0.0.1:9000"]
+
+
+def test_callback_pub_sub_counts_garbage(pair: tuple[ZenohTransport, ZenohTransport]) -> None:
+    a, b = pair
+    got: list[Received[m.LaserScan]] = []
+    lock = threading.Lock()
+
+    def on_scan(r: Received[m.LaserScan]) -> None:
+        with lock:
+            got.append(r)
+
+    a.subscribe_latest("scan", m.LaserScan, on_scan)
+    pub = b.publisher("scan", m.LaserScan)
+    # zenoh declarations propagate asynchronously: publish until the first sample gets through
+    assert wait_for(lambda: (pub.put(scan(0)), bool(got))[1])
+    n0 = len(got)
+    pub.put_bytes(b"\x00\x01\x00\x00garbage")
+    pub.put_bytes(b"")
+    before = time.monotonic_ns()
+    pub.put(scan(7))
+    assert wait_for(lambda: a.stats.decode_failures.get("scan", 0) == 2 and len(got) > n0)
+    last = got[-1]
+    assert last.msg == scan(7)
+    assert last.arrival_ns >= before
+    assert last.topic == "scan"
+    assert "truncated" in a.stats.last_decode_error["scan"] or "header" in a.stats.last_decode_error["scan"]
+    if a.key_style == "bridge":
+        assert last.key == "bot/scan" and last.attachment is None
+    else:
+        assert last.key == f"0/bot/scan/{m.LaserScan.DDS_TYPE}/{m.LaserScan.TYPE_HASH}"
+        assert isinstance(last.attachment, Attachment)
+        assert last.attachment.gid == pub.attachments.gid  # type: ignore[union-attr]
+        seqs = [r.attachment.sequence_number for r in got]  # type: ignore[union-attr]
+        assert seqs == sorted(seqs) and seqs[-1] == pub.attachments.next_sequence - 1  # type: ignore[union-attr]
+    assert not a.handler_errors
+
+
+def test_ring_channel_keeps_latest(pair: tuple[ZenohTransport, ZenohTransport]) -> None:
+    a, b = pair
+    ring = a.subscribe_latest("odom", m.Odometry)
+    pub = b.publisher("odom", m.Odometry)
+    assert wait_for(lambda: (pub.put(m.Odometry(child_frame_id="probe")), a.stats.received.get("odom", 0) > 0
+                             or ring.try_take() is not None)[1])
+    while ring.try_take() is not None:
+        pass
+    sent = b.stats.published["odom"]
+    for i in range(10):
+        pub.put(m.Odometry(child_frame_id=f"n{i}"))
+    # after the last publication has arrived, only it remains in the ring
+    marker = b.publisher("odom_marker", m.Bool)
+    seen = []
+    a.subscribe_latest("odom_marker", m.Bool, seen.append)
+    assert wait_for(lambda: (marker.put(m.Bool(True)), bool(seen))[1])
+    assert b.stats.published["odom"] == sent + 10
+    r = ring.try_take()
+    assert r is not None and r.msg.child_frame_id == "n9"
+    assert ring.try_take() is None
+
+
+def test_raw_wire_bytes_and_attachment(pair: tuple[ZenohTransport, ZenohTransport]) -> None:
+    """A plain zenoh subscriber sees exactly msg.encode() (and the 33-byte attachment in rmw style)."""
+    a, b = pair
+    raw: list[tuple[str, bytes, bytes | None]] = []
+    key = "bot/cmd_vel" if a.key_style == "bridge" else "0/bot/cmd_vel/**"
+    a.session.declare_subscriber(
+        key, lambda s: raw.append((str(s.key_expr), s.payload.to_bytes(),
+                                   None if s.attachment is None else s.attachment.to_bytes()))
+    )
+    pub = b.publisher("cmd_vel", m.TwistStamped)
+    msg = m.TwistStamped(m.Header(m.Time(1, 2), "base_link"), m.Twist(m.Vector3(0.25), m.Vector3(z=0.5)))
+    assert wait_for(lambda: (pub.put(msg, timestamp_ns=42), bool(raw))[1])
+    k, payload, att = raw[-1]
+    assert payload == msg.encode()
+    if a.key_style == "bridge":
+        assert k == "bot/cmd_vel" and att is None
+    else:
+        assert k == "0/bot/cmd_vel/geometry_msgs::msg::dds_::TwistStamped_/" + m.TwistStamped.TYPE_HASH
+        assert att is not None and len(att) == 33 and att[8:16] == (42).to_bytes(8, "little") and att[16] == 16
+
+
+def test_rmw_subscriber_accepts_other_type_hash() -> None:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with ZenohTransport(listen=[ep], key_style="rmw_zenoh", domain_id=5) as a, \
+            zenoh.open(make_zenoh_config([ep], [])) as raw:
+        got: list[Received[m.Bool]] = []
+        a.subscribe_latest("estop", m.Bool, got.append)
+        key = "5/estop/std_msgs::msg::dds_::Bool_/TypeHashNotSupported"
+        assert wait_for(lambda: (raw.put(key, m.Bool(True).encode()), bool(got))[1])
+        assert got[-1].msg.data is True and got[-1].attachment is None
+        n = len(got)
+        raw.put("6/estop/std_msgs::msg::dds_::Bool_/" + m.Bool.TYPE_HASH, m.Bool(False).encode())  # other domain
+        raw.put(key, m.Bool(True).encode())
+        assert wait_for(lambda: len(got) > n)
+        assert all(r.msg.data is True for r in got)
+
+
+def test_namespaces_isolate() -> None:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with ZenohTransport(listen=[ep], namespace="r1") as a, ZenohTransport(connect=[ep], namespace="r2") as b, \
+            ZenohTransport(connect=[ep], namespace="r1") as c:
+        got: list[Received[m.Bool]] = []
+        a.subscribe_latest("estop", m.Bool, got.append)
+        other, same = b.publisher("estop", m.Bool), c.publisher("estop", m.Bool)
+        assert wait_for(lambda: (other.put(m.Bool(False)), same.put(m.Bool(True)), bool(got))[2])
+        assert all(r.msg.data is True for r in got)
+
+
+def test_publisher_type_check_and_closed_transport() -> None:
+    t = ZenohTransport(listen=[])
+    with pytest.raises(RuntimeError, match="not open"):
+        t.publisher("scan", m.LaserScan)
+    with t:
+        pub = t.publisher("scan", m.LaserScan)
+        with pytest.raises(TypeError, match="LaserScan"):
+            pub.put(m.Bool(True))  # type: ignore[arg-type]
+    t.close()  # idempotent
+    with pytest.raises(ValueError, match="key style"):
+        ZenohTransport(key_style="dds")  # type: ignore[arg-type]
+
+
+def test_handler_exception_is_recorded_not_fatal() -> None:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with ZenohTransport(listen=[ep]) as a, ZenohTransport(connect=[ep]) as b:
+        calls: list[int] = []
+
+        def bad(r: Received[m.Bool]) -> None:
+            calls.append(1)
+            raise RuntimeError("boom")
+
+        a.subscribe_latest("estop", m.Bool, bad)
+        pub = b.publisher("estop", m.Bool)
+        assert wait_for(lambda: (pub.put(m.Bool(True)), len(calls) >= 2)[1])
+        assert a.handler_errors and "boom" in a.handler_errors[0]

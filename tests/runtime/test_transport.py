@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import socket
 import threading
 import time
@@ -202,3 +203,29 @@ def test_handler_exception_is_recorded_not_fatal() -> None:
         pub = b.publisher("estop", m.Bool)
         assert wait_for(lambda: (pub.put(m.Bool(True)), len(calls) >= 2)[1])
         assert a.handler_errors and "boom" in a.handler_errors[0]
+
+
+def test_publish_scan_tool_reaches_a_subscriber() -> None:
+    """tools/publish_scan.py (the script docs/wire-format.md tells users to run) feeds a subscriber."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "tools" / "publish_scan.py"
+    spec = importlib.util.spec_from_file_location("publish_scan", path)
+    assert spec is not None and spec.loader is not None
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with ZenohTransport(listen=[ep], key_style="rmw_zenoh", namespace="r") as t:
+        scans: list[Received[m.LaserScan]] = []
+        goals: list[Received[m.PoseStamped]] = []
+        t.subscribe_latest("scan", m.LaserScan, scans.append)
+        t.subscribe_latest("goal_pose", m.PoseStamped, goals.append)
+        args = ["--connect", ep, "--key-style", "rmw_zenoh", "--namespace", "r", "--wall", "1.5",
+                "--goal", "3", "1", "--count", "5", "--rate", "50"]
+        assert tool.main(args) == 0
+        assert wait_for(lambda: len(scans) == 5 and len(goals) == 5)
+        s = scans[-1].msg
+        assert s.ranges.size == 720 and math.isclose(float(s.ranges.min()), 1.5, rel_tol=1e-6)
+        assert (goals[-1].msg.pose.position.x, goals[-1].msg.pose.position.y) == (3.0, 1.0)
+        assert scans[-1].attachment is not None

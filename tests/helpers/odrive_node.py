@@ -1,0 +1,79 @@
+"""A test double that plays ODrive axes on a python-can virtual bus (decodes commands, answers like firmware)."""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+
+import can
+
+from hdlrm.runtime import odrive as od
+
+_channels = itertools.count()
+
+
+def fresh_channel(prefix: str = "hdlrm-test") -> str:
+    """A virtual-bus channel name no other test uses (virtual channels are process-global)."""
+    return f"{prefix}-{next(_channels)}"
+
+
+@dataclass
+class Axis:
+    node_id: int
+    state: int = od.AxisState.IDLE
+    error: int = 0
+    control_mode: int | None = None
+    input_mode: int | None = None
+    input_vel: float | None = None
+    pos_rev: float = 0.0
+    log: list[tuple[int, object]] = field(default_factory=list)  # (cmd, payload) in arrival order
+
+
+class FakeODrives:
+    """Reads every frame for its node ids; ``process()`` is explicit so tests stay deterministic."""
+
+    def __init__(self, channel: str, node_ids=(0, 1)):
+        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.axes = {n: Axis(n) for n in node_ids}
+        self.frames: list[can.Message] = []
+
+    def close(self) -> None:
+        self.bus.shutdown()
+
+    def process(self, timeout: float = 0.0) -> int:
+        n = 0
+        while (msg := self.bus.recv(timeout)) is not None:
+            timeout = 0.0
+            self.frames.append(msg)
+            n += 1
+            node, cmd, payload = od.parse(msg)
+            ax = self.axes.get(node)
+            if ax is None:
+                continue
+            ax.log.append((cmd, payload))
+            if cmd == od.Cmd.SET_AXIS_STATE:
+                ax.state = payload if not ax.error else od.AxisState.IDLE
+            elif cmd == od.Cmd.SET_CONTROLLER_MODE:
+                ax.control_mode, ax.input_mode = payload.control_mode, payload.input_mode
+            elif cmd == od.Cmd.SET_INPUT_VEL:
+                ax.input_vel = payload.vel_rev_s
+            elif cmd == od.Cmd.ESTOP:
+                ax.error |= od.AxisError.ESTOP_REQUESTED
+                ax.state = od.AxisState.IDLE
+            elif cmd == od.Cmd.CLEAR_ERRORS:
+                ax.error = 0
+            elif cmd == od.Cmd.GET_ENCODER_ESTIMATES and msg.is_remote_frame:
+                self.send_encoder(node)
+        return n
+
+    def cmds(self, node: int) -> list[int]:
+        return [c for c, _ in self.axes[node].log]
+
+    def send_heartbeat(self, node: int) -> None:
+        ax = self.axes[node]
+        self.bus.send(od.encode_heartbeat(node, od.Heartbeat(ax.error, ax.state, 0, False)))
+
+    def send_encoder(self, node: int, vel: float | None = None) -> None:
+        ax = self.axes[node]
+        v = ax.input_vel or 0.0 if vel is None else vel
+        self.bus.send(od.encode_encoder_estimates(node, od.EncoderEstimates(ax.pos_rev, v)))

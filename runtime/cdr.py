@@ -46,6 +46,22 @@ _LE = _structs("<")
 _BE = _structs(">")
 
 
+_DTYPE_CACHE: dict[tuple[str, str], tuple[np.dtype, np.dtype]] = {}
+
+
+def _dtypes(order: str, kind: str) -> tuple[np.dtype, np.dtype]:
+    """(wire dtype, native dtype) for e.g. ('<', 'f4'); the same object when no byte swap is needed."""
+    key = (order, kind)
+    hit = _DTYPE_CACHE.get(key)
+    if hit is None:
+        wire = np.dtype(order + kind)
+        native = np.dtype(kind)
+        if wire == native:
+            wire = native
+        hit = _DTYPE_CACHE[key] = (wire, native)
+    return hit
+
+
 class CdrWriter:
     """Appends little-endian CDR to a buffer that already holds the encapsulation header."""
 
@@ -256,13 +272,18 @@ class CdrReader:
         """A fixed array (count given) or a sequence (count None). Returns a native-order copy."""
         if count is None:
             count = self._get("I", 4)[0]
-        dt = np.dtype(self._dt + dtype)
+        wire, native = _dtypes(self._dt, dtype)
         if count == 0:
-            return np.zeros(0, dtype=dt.newbyteorder("="))
-        self.align(dt.itemsize)
-        mv = self._take(count * dt.itemsize, f"array of {count} x {dtype}")
-        arr = np.frombuffer(mv, dtype=dt)
-        return arr.astype(dt.newbyteorder("="), copy=True)
+            return np.zeros(0, dtype=native)
+        size = wire.itemsize
+        pos = self.pos
+        pos += -pos % min(size, self.maxalign)
+        n = count * size
+        if n > self.end - pos:
+            raise CdrError(f"payload truncated: array of {count} x {dtype} needs {n} bytes, {self.end - pos} left")
+        self.pos = pos + n
+        arr = np.frombuffer(self.mv, dtype=wire, count=count, offset=pos)
+        return arr.copy() if wire is native else arr.astype(native)
 
     def octets(self) -> bytes:
         n = self._get("I", 4)[0]

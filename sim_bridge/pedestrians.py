@@ -1,0 +1,251 @@
+"""Pedestrian behaviour model, vectorised over N environments x P pedestrians (numpy only).
+
+Used by both the fast simulator and the pybullet bridge, so pedestrians move the same way in both.
+
+Behaviours (hdlrm.sim_bridge.worlds.SOCIAL / FLOW / WAYPOINT):
+
+* SOCIAL: goal-directed walker, social force model (Helbing & Molnar 1995, circular specification with
+  anisotropy): driving term (v0 e - v) / tau, exponential repulsion from other pedestrians (and from the
+  robot, scaled by ``robot_awareness``), walls and cylinders; a new visible goal when one is reached.
+* FLOW: the same forces, shuttling between two ends of a corridor (a bidirectional flow).
+* WAYPOINT: random-waypoint walker: driving term and obstacle repulsion only; ignores people and robot.
+
+Forces are per unit mass (m/s^2). Integration is semi-implicit Euler at the caller's dt (the fast
+simulator uses 0.05 s substeps). Goals are re-drawn deterministically from (scenario seed, pedestrian,
+count) by an integer hash, so a scenario's crowd does not depend on how many environments run beside it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .worlds import FLOW, SOCIAL, WAYPOINT, Scenario, segments_cross
+
+FAR = 1.0e4  # where padding (inactive pedestrians / missing geometry) lives: beyond every sensor
+
+
+@dataclass(frozen=True)
+class SocialForceParams:
+    tau: float = 0.5  # s, relaxation time of the driving term
+    a_ped: float = 2.0  # m/s^2, pedestrian repulsion strength
+    b_ped: float = 0.3  # m, its range
+    anisotropy: float = 0.35  # weight of interactions behind a pedestrian (1 = isotropic)
+    a_wall: float = 3.0
+    b_wall: float = 0.15
+    k_contact: float = 20.0  # 1/s^2 body force on overlap, keeps discs from interpenetrating
+    goal_reached: float = 0.5  # m
+    speed_cap: float = 1.3  # x preferred speed
+    stuck_time_s: float = 3.0  # slower than 0.1 m/s for this long -> new goal
+    interaction_range: float = 3.0  # m, pedestrian/robot forces are cut off beyond this
+
+
+def _hash(*parts: np.ndarray) -> np.ndarray:
+    """splitmix64-style mixing of integer arrays -> uint64."""
+    with np.errstate(over="ignore"):
+        h = np.uint64(0x9E3779B97F4A7C15)
+        for p in parts:
+            h = h ^ (np.asarray(p).astype(np.uint64) + np.uint64(0x9E3779B97F4A7C15))
+            h = (h ^ (h >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+            h = (h ^ (h >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+            h = h ^ (h >> np.uint64(31))
+    return h
+
+
+class PedestrianBatch:
+    """Pedestrians of N environments, padded to P slots (inactive slots sit far away and never move)."""
+
+    def __init__(self, n_envs: int, params: SocialForceParams | None = None):
+        self.n = n_envs
+        self.params = params or SocialForceParams()
+        self._alloc(0, 1)
+
+    def _alloc(self, p: int, g: int) -> None:
+        n = self.n
+        self.p = p
+        self.pos = np.full((n, p, 2), FAR) + np.arange(p)[None, :, None] * 10.0
+        self.vel = np.zeros((n, p, 2))
+        self.radius = np.full((n, p), 0.25)
+        self.pref = np.ones((n, p))
+        self.goal = self.pos.copy()
+        self.behaviour = np.full((n, p), WAYPOINT, dtype=np.int64)
+        self.waypoints = np.repeat(self.pos[:, :, None, :], 2, axis=2)
+        self.leg = np.zeros((n, p), dtype=np.int64)  # FLOW: index of the end walked towards
+        self.active = np.zeros((n, p), bool)
+        self.slow_time = np.zeros((n, p))
+        self.count = np.zeros((n, p), dtype=np.int64)  # goals drawn so far (hash input)
+        self.seed = np.zeros(n, dtype=np.int64)
+        self.points = np.zeros((n, g, 2))
+        self.n_points = np.ones(n, dtype=np.int64)
+        self.awareness = np.zeros(n)
+
+    def _grow(self, p: int, g: int) -> None:
+        if p <= self.p and g <= self.points.shape[1]:
+            return
+        old = {k: getattr(self, k) for k in ("pos", "vel", "radius", "pref", "goal", "behaviour", "waypoints",
+                                              "leg", "active", "slow_time", "count", "points")}
+        seed, n_points, aw = self.seed, self.n_points, self.awareness
+        self._alloc(max(p, self.p), max(g, self.points.shape[1]))
+        for k, v in old.items():
+            if k == "points":
+                self.points[:, : v.shape[1]] = v
+            else:
+                getattr(self, k)[:, : v.shape[1]] = v
+        self.seed, self.n_points, self.awareness = seed, n_points, aw
+
+    def load(self, i: int, sc: Scenario) -> None:
+        """Put scenario ``sc``'s pedestrians into env slot i (its previous ones are removed)."""
+        peds = sc.peds
+        k = peds.count
+        self._grow(k, max(1, len(sc.ped_goal_points)))
+        self.pos[i] = FAR + np.arange(self.p)[:, None] * 10.0
+        self.vel[i] = 0.0
+        self.active[i] = False
+        self.behaviour[i] = WAYPOINT
+        self.goal[i] = self.pos[i]
+        self.waypoints[i] = self.pos[i][:, None, :]
+        self.leg[i] = 1
+        self.slow_time[i] = 0.0
+        self.count[i] = 0
+        if k:
+            self.pos[i, :k] = peds.positions
+            self.vel[i, :k] = peds.velocities
+            self.radius[i, :k] = peds.radius
+            self.pref[i, :k] = peds.pref_speed
+            self.goal[i, :k] = peds.goals
+            self.behaviour[i, :k] = peds.behaviour
+            self.waypoints[i, :k] = peds.waypoints
+            self.active[i, :k] = True
+        self.seed[i] = sc.seed
+        npts = len(sc.ped_goal_points)
+        self.points[i] = 0.0
+        if npts:
+            self.points[i, :npts] = sc.ped_goal_points
+        self.n_points[i] = max(npts, 1)
+        self.awareness[i] = sc.ped_robot_awareness
+
+    # --------------------------------------------------------------------------------------------------
+    def step(self, dt: float, walls: np.ndarray, cylinders: np.ndarray, robot_xy: np.ndarray | None = None,
+             robot_vel: np.ndarray | None = None, robot_radius: float = 0.2) -> None:
+        """Advance every pedestrian by dt. walls (N, M, 4), cylinders (N, K, 3) padded far away."""
+        if self.p == 0:
+            return
+        prm = self.params
+        pos, vel, act = self.pos, self.vel, self.active
+        # driving term
+        d = self.goal - pos
+        dist = np.sqrt((d * d).sum(-1))
+        e = d / np.maximum(dist, 1e-6)[..., None]
+        acc = (self.pref[..., None] * e - vel) / prm.tau
+        # pedestrian-pedestrian (and robot) repulsion with anisotropy
+        interacts = (self.behaviour != WAYPOINT) & act
+        others_pos, others_vel, others_r = pos, vel, self.radius
+        if robot_xy is not None:
+            others_pos = np.concatenate([pos, robot_xy[:, None, :]], axis=1)
+            others_r = np.concatenate([self.radius, np.full((self.n, 1), robot_radius)], axis=1)
+            del others_vel
+        diff = pos[:, :, None, :] - others_pos[:, None, :, :]  # (N, P, P+1, 2), from other to me
+        dd = np.sqrt((diff * diff).sum(-1))
+        n_ij = diff / np.maximum(dd, 1e-6)[..., None]
+        rr = self.radius[:, :, None] + others_r[:, None, :]
+        speed = np.sqrt((vel * vel).sum(-1))
+        heading = vel / np.maximum(speed, 1e-6)[..., None]
+        cos_phi = -(heading[:, :, None, :] * n_ij).sum(-1)  # other in front -> cos_phi = 1
+        w = prm.anisotropy + (1 - prm.anisotropy) * 0.5 * (1 + cos_phi)
+        mag = prm.a_ped * np.exp((rr - dd) / prm.b_ped) * w + prm.k_contact * np.maximum(rr - dd, 0.0)
+        mag = np.where(dd < prm.interaction_range, mag, 0.0)
+        mag[:, np.eye(self.p, mag.shape[2], dtype=bool)] = 0.0  # no self-interaction
+        if robot_xy is not None:
+            mag[:, :, self.p] *= self.awareness[:, None]
+        f = (mag[..., None] * n_ij).sum(2)
+        acc += np.where(interacts[..., None], f, 0.0)
+        # walls and cylinders (everyone)
+        acc += self._obstacle_force(pos, walls, cylinders)
+        vel_new = vel + acc * dt
+        sp = np.sqrt((vel_new * vel_new).sum(-1))
+        cap = prm.speed_cap * self.pref
+        vel_new *= np.minimum(1.0, cap / np.maximum(sp, 1e-9))[..., None]
+        vel_new = np.where(act[..., None], vel_new, 0.0)
+        self.vel = vel_new
+        self.pos = pos + vel_new * dt
+        # bookkeeping: goals reached / stuck walkers get new goals
+        self.slow_time = np.where(np.sqrt((vel_new * vel_new).sum(-1)) < 0.1, self.slow_time + dt, 0.0)
+        reached = act & ((dist < prm.goal_reached) | (self.slow_time > prm.stuck_time_s))
+        if reached.any():
+            self._new_goals(reached, walls)
+
+    def _obstacle_force(self, pos: np.ndarray, walls: np.ndarray, cyls: np.ndarray) -> np.ndarray:
+        prm = self.params
+        acc = np.zeros_like(pos)
+        r = self.radius[..., None]
+        if walls.shape[1]:
+            x1, y1 = walls[:, None, :, 0], walls[:, None, :, 1]
+            dx, dy = walls[:, None, :, 2] - x1, walls[:, None, :, 3] - y1
+            ll = np.maximum(dx * dx + dy * dy, 1e-12)
+            px, py = pos[..., 0:1], pos[..., 1:2]
+            t = np.clip(((px - x1) * dx + (py - y1) * dy) / ll, 0.0, 1.0)
+            ox, oy = px - (x1 + t * dx), py - (y1 + t * dy)
+            dist = np.maximum(np.sqrt(ox * ox + oy * oy), 1e-6)
+            mag = prm.a_wall * np.exp((r - dist) / prm.b_wall) + prm.k_contact * np.maximum(r - dist, 0.0)
+            mag = np.where(dist < 2.0, mag, 0.0)
+            acc[..., 0] += (mag * ox / dist).sum(-1)
+            acc[..., 1] += (mag * oy / dist).sum(-1)
+        if cyls.shape[1]:
+            ox = pos[..., 0:1] - cyls[:, None, :, 0]
+            oy = pos[..., 1:2] - cyls[:, None, :, 1]
+            dc = np.maximum(np.sqrt(ox * ox + oy * oy), 1e-6)
+            gap = dc - cyls[:, None, :, 2]
+            mag = prm.a_wall * np.exp((r - gap) / prm.b_wall) + prm.k_contact * np.maximum(r - gap, 0.0)
+            mag = np.where(gap < 2.0, mag, 0.0)
+            acc[..., 0] += (mag * ox / dc).sum(-1)
+            acc[..., 1] += (mag * oy / dc).sum(-1)
+        return acc
+
+    def _new_goals(self, reached: np.ndarray, walls: np.ndarray) -> None:
+        ei, pi = np.nonzero(reached)
+        flow = self.behaviour[ei, pi] == FLOW
+        # FLOW: turn round at the end of the corridor
+        fe, fp = ei[flow], pi[flow]
+        self.leg[fe, fp] = 1 - self.leg[fe, fp]
+        self.goal[fe, fp] = self.waypoints[fe, fp, self.leg[fe, fp]]
+        # others: 8 hashed candidate points, first visible one wins (walkers do not aim through walls)
+        oe, op = ei[~flow], pi[~flow]
+        if len(oe):
+            k = 8
+            cnt = self.count[oe, op]
+            h = _hash(self.seed[oe][:, None], op[:, None], cnt[:, None], np.arange(k)[None, :])
+            idx = (h % self.n_points[oe][:, None].astype(np.uint64)).astype(np.int64)
+            cand = self.points[oe[:, None], idx]  # (R, k, 2)
+            blocked = segments_cross(
+                np.broadcast_to(self.pos[oe, op][:, None, :], cand.shape), cand, walls[oe][:, None, :, :]
+            )
+            first = np.where(blocked.all(axis=1), 0, np.argmax(~blocked, axis=1))
+            self.goal[oe, op] = cand[np.arange(len(oe)), first]
+            self.count[oe, op] = cnt + 1
+        self.slow_time[ei, pi] = 0.0
+
+
+class PedestrianModel:
+    """One scenario's pedestrians (the pybullet bridge's entry point): ``step(dt)`` updates
+    ``scenario.peds.positions`` / ``.velocities`` in place."""
+
+    def __init__(self, scenario: Scenario, params: SocialForceParams | None = None):
+        self.scenario = scenario
+        self.batch = PedestrianBatch(1, params)
+        self.batch.load(0, scenario)
+        self._walls = scenario.walls[None].astype(np.float64)
+        self._cyls = scenario.cylinders[None].astype(np.float64)
+
+    def step(self, dt: float, robot_xy: tuple[float, float] | None = None,
+             robot_vel: tuple[float, float] | None = None) -> None:
+        rx = None if robot_xy is None else np.asarray(robot_xy, dtype=np.float64).reshape(1, 2)
+        rv = None if robot_vel is None else np.asarray(robot_vel, dtype=np.float64).reshape(1, 2)
+        self.batch.step(dt, self._walls, self._cyls, rx, rv, self.scenario.robot.radius)
+        k = self.scenario.peds.count
+        self.scenario.peds.positions[:] = self.batch.pos[0, :k]
+        self.scenario.peds.velocities[:] = self.batch.vel[0, :k]
+        self.scenario.peds.goals[:] = self.batch.goal[0, :k]
+
+
+__all__ = ["PedestrianBatch", "PedestrianModel", "SocialForceParams", "SOCIAL", "FLOW", "WAYPOINT"]

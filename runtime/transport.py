@@ -181,6 +181,7 @@ class ZenohTransport:
         domain_id: int = 0,
         multicast: bool = False,
         config: zenoh.Config | None = None,
+        config_file: str | None = None,
         any_hash: bool = True,
     ) -> None:
         if key_style not in ("bridge", "rmw_zenoh"):
@@ -189,7 +190,9 @@ class ZenohTransport:
         self.namespace = namespace
         self.domain_id = int(domain_id)
         self.any_hash = any_hash
-        self._config = config if config is not None else make_zenoh_config(connect, listen, multicast)
+        if config is None:
+            config = make_zenoh_config(connect, listen, multicast, config_file=config_file or None)
+        self._config = config
         self._session: zenoh.Session | None = None
         self._entities: list[Subscription[Any] | TypedPublisher[Any]] = []
         self.stats = TransportStats()

@@ -29,6 +29,10 @@ class RobotGeometry:
     track_width: float = 0.3
     wheel_width: float = 0.025
     wheel_mass: float = 0.4
+    #: Moment of inertia of one wheel about its axle incl. the motor rotor reflected through the gear.
+    wheel_inertia: float = 0.0005
+    #: Rolling resistance coefficient C_rr (resisting force = C_rr x normal force).
+    rolling_resistance: float = 0.02
     body_height: float = 0.15
     #: Height of the body's underside above the ground.
     ground_clearance: float = 0.02
@@ -67,7 +71,10 @@ def diff_drive_urdf(g: RobotGeometry) -> str:
     # Body centre height relative to the axle frame.
     zc = g.ground_clearance + g.body_height / 2 - g.wheel_radius
     bx, by, bz = _cyl_inertia(body_mass, g.radius, g.body_height)
-    wx, _, wz = _cyl_inertia(g.wheel_mass, g.wheel_radius, g.wheel_width)
+    wx, _, _ = _cyl_inertia(g.wheel_mass, g.wheel_radius, g.wheel_width)
+    wz = g.wheel_inertia
+    # Bullet's rolling friction is a length: resisting torque = coefficient x normal force.
+    roll = g.rolling_resistance * g.wheel_radius
     caster_x = g.radius - g.caster_radius - 0.01
     caster_z = g.caster_radius + g.caster_gap - g.wheel_radius
     cm = 0.05
@@ -82,7 +89,7 @@ def diff_drive_urdf(g: RobotGeometry) -> str:
     <visual><origin rpy="{math.pi / 2} 0 0"/><geometry>
       <cylinder radius="{g.wheel_radius}" length="{g.wheel_width}"/></geometry></visual>
     <collision><geometry><sphere radius="{g.wheel_radius}"/></geometry></collision>
-    <contact><lateral_friction value="1.0"/><rolling_friction value="0.0"/>
+    <contact><lateral_friction value="1.0"/><rolling_friction value="{roll:.6g}"/>
       <spinning_friction value="0.001"/></contact>
   </link>
   <joint name="{side}_wheel_joint" type="continuous">

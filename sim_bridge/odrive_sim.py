@@ -32,8 +32,9 @@ TWO_PI = 2.0 * math.pi
 class WheelDrive(Protocol):
     """What an axis needs from the physics: a wheel joint."""
 
-    def command(self, vel_rad_s: float, max_torque_nm: float) -> None:
-        """Drive the joint towards vel_rad_s with at most max_torque_nm (0 rad/s + friction when disarmed)."""
+    def command(self, vel_rad_s: float, max_torque_nm: float, powered: bool = True) -> None:
+        """Drive the joint towards vel_rad_s with at most max_torque_nm. Disarmed: target 0 with the
+        drivetrain friction as the torque limit and ``powered=False`` (a passive brake draws no power)."""
 
     def read(self) -> tuple[float, float]:
         """(joint position rad, joint velocity rad/s)."""
@@ -162,7 +163,7 @@ class SimulatedAxis:
             self.watchdog_trips += 1
             self._disarm(int(AxisError.WATCHDOG_TIMER_EXPIRED))
         if not self.armed:
-            self.wheel.command(0.0, cfg.idle_friction_torque_nm)
+            self.wheel.command(0.0, cfg.idle_friction_torque_nm, powered=False)
             return
         target = self.input_vel if self.control_mode == ControlMode.VELOCITY_CONTROL else 0.0
         target = max(-cfg.vel_limit_rev_s, min(cfg.vel_limit_rev_s, target))

@@ -129,3 +129,49 @@ class AttachmentSource:
             seq = self.next_sequence
             self.next_sequence += 1
         return Attachment(seq, time.time_ns() if timestamp_ns is None else int(timestamp_ns), self.gid)
+
+
+# --- rmw_zenoh liveliness tokens (graph discovery: `ros2 node list`, `ros2 topic info`) ---------------
+# Format from rmw_zenoh_cpp liveliness_utils.cpp (Entity::Entity): '/' in names is mangled to '%', an
+# empty namespace or enclave is '%', and the QoS chunk is reliability:durability:history,depth:deadline:
+# lifespan:liveliness with empty = rmw default; rmw_zenoh's own nodes show the depth explicitly, e.g.
+# "::,10:,:,:,," for a default rclcpp publisher (reliable, volatile, keep-last 10), which we announce too.
+
+LIVELINESS_PREFIX = "@ros2_lv"
+DEFAULT_QOS_KEY = "::,10:,:,:,,"
+
+
+def mangle(name: str) -> str:
+    return name.replace("/", "%")
+
+
+def _ns_fqn(namespace: str) -> str:
+    ns = namespace.strip("/")
+    return "/" + ns if ns else "/"
+
+
+def node_token(domain_id: int, zid: str, node_id: int, node_name: str, namespace: str = "") -> str:
+    """``@ros2_lv/<domain>/<zid>/<nid>/<nid>/NN/%/<ns>/<node>``."""
+    if not _TOKEN.match(node_name):
+        raise ValueError(f"invalid ROS node name {node_name!r}")
+    return f"{LIVELINESS_PREFIX}/{domain_id}/{zid}/{node_id}/{node_id}/NN/%/{mangle(_ns_fqn(namespace))}/{node_name}"
+
+
+def entity_token(
+    kind: Literal["MP", "MS"],
+    domain_id: int,
+    zid: str,
+    node_id: int,
+    entity_id: int,
+    node_name: str,
+    topic: str,
+    msg_cls: type[Message],
+    namespace: str = "",
+    qos: str = DEFAULT_QOS_KEY,
+) -> str:
+    """Publisher (``MP``) or subscription (``MS``) token of ``topic`` for a node in ``namespace``."""
+    fqn = "/" + qualified_topic(topic, namespace)
+    return (
+        f"{LIVELINESS_PREFIX}/{domain_id}/{zid}/{node_id}/{entity_id}/{kind}/%/{mangle(_ns_fqn(namespace))}/"
+        f"{node_name}/{mangle(fqn)}/{msg_cls.DDS_TYPE}/{msg_cls.TYPE_HASH}/{qos}"
+    )

@@ -18,7 +18,16 @@ from typing import Any, Generic, TypeVar
 
 import zenoh
 
-from .keys import Attachment, AttachmentError, AttachmentSource, KeyStyle, subscribe_key, topic_key
+from .keys import (
+    Attachment,
+    AttachmentError,
+    AttachmentSource,
+    KeyStyle,
+    entity_token,
+    node_token,
+    subscribe_key,
+    topic_key,
+)
 from .messages import Message, MessageDecodeError
 
 M = TypeVar("M", bound=Message)
@@ -99,6 +108,7 @@ class Subscription(Generic[M]):
             self._sub = sess.declare_subscriber(key, zenoh.handlers.RingChannel(1))
         else:
             self._sub = sess.declare_subscriber(key, self._on_sample)
+        self._token = transport._announce("MS", topic, msg_cls)
 
     def _decode(self, sample: zenoh.Sample, arrival_ns: int) -> Received[M] | None:
         t = self._t
@@ -138,6 +148,8 @@ class Subscription(Generic[M]):
         return self._decode(s, time.monotonic_ns())
 
     def undeclare(self) -> None:
+        if self._token is not None:
+            self._token.undeclare()
         self._sub.undeclare()
 
 
@@ -149,6 +161,7 @@ class TypedPublisher(Generic[M]):
         self._t = transport
         self._pub = transport.session.declare_publisher(key)
         self.attachments: AttachmentSource | None = AttachmentSource() if attach else None
+        self._token = transport._announce("MP", topic, msg_cls)
 
     def put(self, msg: M, timestamp_ns: int | None = None) -> None:
         """``timestamp_ns``: attachment source time (ns since the epoch), default now."""
@@ -165,6 +178,8 @@ class TypedPublisher(Generic[M]):
         self._t.stats._inc(self._t.stats.published, self.topic)
 
     def undeclare(self) -> None:
+        if self._token is not None:
+            self._token.undeclare()
         self._pub.undeclare()
 
 
@@ -183,7 +198,11 @@ class ZenohTransport:
         config: zenoh.Config | None = None,
         config_file: str | None = None,
         any_hash: bool = True,
+        node_name: str = "hdlrm_runtime",
+        announce: bool | None = None,
     ) -> None:
+        """``announce``: declare rmw_zenoh liveliness tokens (a node ``node_name`` and one per publisher /
+        subscription) so ROS 2 graph tools list them; default: on in rmw_zenoh style, off in bridge style."""
         if key_style not in ("bridge", "rmw_zenoh"):
             raise ValueError(f"unknown key style {key_style!r} (expected bridge or rmw_zenoh)")
         self.key_style: KeyStyle = key_style
@@ -197,12 +216,31 @@ class ZenohTransport:
         self._entities: list[Subscription[Any] | TypedPublisher[Any]] = []
         self.stats = TransportStats()
         self.handler_errors: list[str] = []
+        self.node_name = node_name
+        self.announce = (key_style == "rmw_zenoh") if announce is None else announce
+        self._node_token: Any = None
+        self._next_entity_id = 1
 
     # --- lifecycle -------------------------------------------------------------------------------
     def open(self) -> ZenohTransport:
         if self._session is None:
             self._session = zenoh.open(self._config)
+            if self.announce:
+                key = node_token(self.domain_id, self.zid, 0, self.node_name, self.namespace)
+                self._node_token = self._session.liveliness().declare_token(key)
         return self
+
+    @property
+    def zid(self) -> str:
+        return str(self.session.zid())
+
+    def _announce(self, kind: str, topic: str, msg_cls: type[Message]) -> Any:
+        if not self.announce:
+            return None
+        eid, self._next_entity_id = self._next_entity_id, self._next_entity_id + 1
+        key = entity_token(kind, self.domain_id, self.zid, 0, eid, self.node_name, topic, msg_cls,  # type: ignore[arg-type]
+                           self.namespace)
+        return self.session.liveliness().declare_token(key)
 
     def close(self) -> None:
         """Undeclare everything and close the session. Idempotent."""
@@ -215,6 +253,12 @@ class ZenohTransport:
             except Exception:  # noqa: BLE001 - closing anyway
                 pass
         self._entities.clear()
+        if self._node_token is not None:
+            try:
+                self._node_token.undeclare()
+            except Exception:  # noqa: BLE001 - closing anyway
+                pass
+            self._node_token = None
         sess.close()
 
     def __enter__(self) -> ZenohTransport:

@@ -112,3 +112,20 @@ def test_attachment_source_counts_and_keeps_gid() -> None:
     assert a.gid == b.gid and len(a.gid) == 16
     assert b.source_timestamp_ns == 123 and a.source_timestamp_ns > 1_600_000_000 * 10**9
     assert AttachmentSource().gid != src.gid
+
+
+def test_liveliness_tokens_match_rmw_zenoh_examples() -> None:
+    from hdlrm.runtime.keys import entity_token, node_token
+
+    zid = "aac3178e146ba6f1fc6e6a4085e77f21"
+    # the examples in rmw_zenoh docs/design.md (domain 2, `listener` node, subscription on `chatter`)
+    assert node_token(2, zid, 0, "listener") == f"@ros2_lv/2/{zid}/0/0/NN/%/%/listener"
+    assert entity_token("MS", 2, zid, 0, 10, "listener", "chatter", m.String) == (
+        f"@ros2_lv/2/{zid}/0/10/MS/%/%/listener/%chatter/std_msgs::msg::dds_::String_/"
+        "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18/::,10:,:,:,,"
+    )
+    tok = entity_token("MP", 0, zid, 0, 3, "hdlrm_runtime", "camera/depth/image_raw", m.Image, "robot1")
+    assert tok.startswith(f"@ros2_lv/0/{zid}/0/3/MP/%/%robot1/hdlrm_runtime/%robot1%camera%depth%image_raw/")
+    zenoh.KeyExpr(tok)  # valid key expression
+    with pytest.raises(ValueError):
+        node_token(0, zid, 0, "bad name")

@@ -229,3 +229,32 @@ def test_publish_scan_tool_reaches_a_subscriber() -> None:
         assert s.ranges.size == 720 and math.isclose(float(s.ranges.min()), 1.5, rel_tol=1e-6)
         assert (goals[-1].msg.pose.position.x, goals[-1].msg.pose.position.y) == (3.0, 1.0)
         assert scans[-1].attachment is not None
+
+
+def test_rmw_style_announces_liveliness_tokens() -> None:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with ZenohTransport(listen=[ep], key_style="rmw_zenoh", namespace="robot1") as t, \
+            zenoh.open(make_zenoh_config([ep], [])) as graph:
+        seen: set[str] = set()
+        lock = threading.Lock()
+
+        def on_token(s: zenoh.Sample) -> None:
+            with lock:
+                (seen.add if s.kind == zenoh.SampleKind.PUT else seen.discard)(str(s.key_expr))
+
+        graph.liveliness().declare_subscriber("@ros2_lv/0/**", on_token, history=True)
+        sub = t.subscribe_latest("scan", m.LaserScan)
+        t.publisher("cmd_vel", m.TwistStamped)
+        zid = t.zid
+        want = {
+            f"@ros2_lv/0/{zid}/0/0/NN/%/%robot1/hdlrm_runtime",
+            f"@ros2_lv/0/{zid}/0/1/MS/%/%robot1/hdlrm_runtime/%robot1%scan/{m.LaserScan.DDS_TYPE}/"
+            f"{m.LaserScan.TYPE_HASH}/::,10:,:,:,,",
+            f"@ros2_lv/0/{zid}/0/2/MP/%/%robot1/hdlrm_runtime/%robot1%cmd_vel/{m.TwistStamped.DDS_TYPE}/"
+            f"{m.TwistStamped.TYPE_HASH}/::,10:,:,:,,",
+        }
+        assert wait_for(lambda: want <= seen)
+        sub.undeclare()  # undeclaring the subscription withdraws its token
+        assert wait_for(lambda: not any("/MS/" in k for k in seen))
+    with ZenohTransport(listen=[]) as bridge_style:
+        assert not bridge_style.announce

@@ -1,0 +1,49 @@
+"""Latency statistics and the status document published on ``hdlrm/status`` (std_msgs/String JSON)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class LatencyStats:
+    """Scan-arrival -> CAN-send latencies: a ring of the most recent ``window`` cycles for p50/p99,
+    plus lifetime count, max and deadline misses (consecutive and total)."""
+
+    def __init__(self, budget_s: float, window: int = 1024):
+        self.budget_s = budget_s
+        self._ring = np.zeros(window, dtype=np.float64)
+        self._n = 0
+        self.count = 0
+        self.max_s = 0.0
+        self.misses = 0
+        self.consecutive_misses = 0
+
+    def add(self, latency_s: float) -> bool:
+        """Record one cycle; returns True if it missed the budget."""
+        self._ring[self._n % len(self._ring)] = latency_s
+        self._n += 1
+        self.count += 1
+        self.max_s = max(self.max_s, latency_s)
+        miss = latency_s > self.budget_s
+        if miss:
+            self.misses += 1
+            self.consecutive_misses += 1
+        else:
+            self.consecutive_misses = 0
+        return miss
+
+    def recent(self) -> np.ndarray:
+        return self._ring[: min(self._n, len(self._ring))]
+
+    def summary(self) -> dict[str, float | int | None]:
+        r = self.recent()
+        p50, p99 = (np.percentile(r, [50, 99]) * 1e3).tolist() if len(r) else (None, None)
+        return {
+            "cycles": self.count,
+            "p50_ms": None if p50 is None else round(p50, 4),
+            "p99_ms": None if p99 is None else round(p99, 4),
+            "max_ms": round(self.max_s * 1e3, 4),
+            "budget_ms": round(self.budget_s * 1e3, 3),
+            "deadline_misses": self.misses,
+            "consecutive_misses": self.consecutive_misses,
+        }

@@ -162,15 +162,19 @@ class BulletWorld:
         self,
         scenario: Scenario,
         physics_hz: float = 240.0,
-        ped_hz: float = 60.0,
+        ped_hz: float = 20.0,
+        ped_place_hz: float = 60.0,
         camera: ImageSpec | None = None,
         lidar_noise: bool = True,
         seed: int | None = None,
     ):
-        if physics_hz <= 0 or ped_hz <= 0:
-            raise ValueError("physics_hz and ped_hz must be positive")
+        if physics_hz <= 0 or ped_hz <= 0 or ped_place_hz < ped_hz:
+            raise ValueError("need physics_hz, ped_hz > 0 and ped_place_hz >= ped_hz")
         self.dt = 1.0 / physics_hz
+        # The behaviour model steps at ped_hz (20 Hz = the fast simulator's 0.05 s substep); in between the
+        # bodies are moved along their velocity at ped_place_hz, so the robot never meets a 7 cm jump.
         self._ped_every = max(1, round(physics_hz / ped_hz))
+        self._place_every = max(1, round(physics_hz / ped_place_hz))
         self.camera_spec = camera
         self.lidar_noise = lidar_noise
         self.cid = pb.connect(pb.DIRECT)
@@ -191,7 +195,8 @@ class BulletWorld:
         self.rng = np.random.default_rng(scenario.seed if self._seed is None else self._seed)
         self.t = 0.0
         self.steps = 0
-        self.energy_j = 0.0
+        self._energy_j = 0.0
+        self._power_buf: list[tuple[float, float, float, float]] = []
         self.contact_steps = 0
         self.max_contact_force = 0.0
 
@@ -201,6 +206,7 @@ class BulletWorld:
         self.static_bodies = self._build_static(scenario)
         self.ped_model = PedestrianModel(scenario)
         self.ped_bodies = self._build_peds(scenario)
+        self._ped_t = 0.0  # time of the behaviour model's state
         self._build_robot(scenario)
         self._lidar_setup()
         self._in_contact = False
@@ -318,41 +324,68 @@ class BulletWorld:
             raise ValueError(f"expected {peds.count} pedestrian positions, got {len(pos)}")
         peds.positions[:] = pos
         self.ped_model.batch.pos[0, : peds.count] = pos
+        self._ped_t = self.t
         self._place_peds()
+
+    def ped_positions(self) -> np.ndarray:
+        """Where the pedestrian bodies are now (P, 2): the model's state moved on by its velocities."""
+        peds = self.scenario.peds
+        return peds.positions + peds.velocities * (self.t - self._ped_t)
 
     def _place_peds(self) -> None:
         z = self._ped_z
-        for body, (px, py) in zip(self.ped_bodies, self.scenario.peds.positions, strict=True):
+        for body, (px, py) in zip(self.ped_bodies, self.ped_positions(), strict=True):
             pb.resetBasePositionAndOrientation(body, [px, py, z], [0, 0, 0, 1], physicsClientId=self.cid)
 
     # --- stepping ----------------------------------------------------------------------------------------
     def step(self) -> None:
         """One physics step (wheel commands must already be set, e.g. by the simulated ODrives)."""
         cid = self.cid
-        if self.ped_bodies and self.steps % self._ped_every == 0:
-            st = self.robot_state()
-            self.ped_model.step(self.dt * self._ped_every, (st.x, st.y), (st.vx, st.vy))
-            self._place_peds()
+        if self.ped_bodies:
+            if self.steps % self._ped_every == 0:
+                st = self.robot_state()
+                self.ped_model.step(self.dt * self._ped_every, (st.x, st.y), (st.vx, st.vy))
+                self._ped_t = self.t
+                self._place_peds()
+            elif self.steps % self._place_every == 0:
+                self._place_peds()
         pb.stepSimulation(physicsClientId=cid)
         self.steps += 1
         self.t = self.steps * self.dt
-        # energy: measured joint torque x speed through the shared motor model, only while powered
-        p_total = self.robot_spec.idle_power_w
-        for w in (self.left, self.right):
-            if w.powered:
-                _, vel, _, tau = pb.getJointState(self.robot, w.joint, physicsClientId=cid)
-                p_total += float(wheel_power(np.float64(tau), np.float64(vel), self.robot_spec))
-        self.energy_j += p_total * self.dt
+        # energy: measured joint torque x speed, buffered and put through the shared motor model in bulk
+        (_, vl, _, tl), (_, vr, _, tr) = pb.getJointStates(
+            self.robot, [self.left.joint, self.right.joint], physicsClientId=cid
+        )
+        self._power_buf.append(
+            (tl if self.left.powered else 0.0, vl, tr if self.right.powered else 0.0, vr)
+        )
+        if len(self._power_buf) >= 64:
+            self._flush_energy()
         # physical contact of the robot with anything but the floor
         self._in_contact = self._robot_touches()
         if self._in_contact:
             self.contact_steps += 1
 
+    def _flush_energy(self) -> None:
+        if not self._power_buf:
+            return
+        a = np.asarray(self._power_buf, dtype=np.float64)
+        self._power_buf.clear()
+        p = wheel_power(a[:, [0, 2]], a[:, [1, 3]], self.robot_spec).sum() + self.robot_spec.idle_power_w * len(a)
+        self._energy_j += float(p) * self.dt
+
+    @property
+    def energy_j(self) -> float:
+        """Electrical energy drawn by the two motors since the episode started (J)."""
+        self._flush_energy()
+        return self._energy_j
+
     def _robot_touches(self) -> bool:
         pts = pb.getContactPoints(bodyA=self.robot, physicsClientId=self.cid)
         touching = False
         for c in pts:
-            if c[2] != self.plane:
+            # c[8] = contact distance; Bullet also lists points up to its margin apart: count only touches
+            if c[2] != self.plane and c[8] <= 0.0:
                 touching = True
                 self.max_contact_force = max(self.max_contact_force, c[9])
         return touching

@@ -32,17 +32,23 @@ from .messages import Message, MessageDecodeError
 
 M = TypeVar("M", bound=Message)
 
+#: Default listener: an ephemeral port on loopback. Since Zenoh 1.9 peers only exchange data over direct
+#: links (a clique; routers no longer broker between peers), so a peer that listens nowhere gets no data
+#: from other peers that share its router. Port 0 keeps it loopback-only; gossip tells the others where.
+DEFAULT_LISTEN: tuple[str, ...] = ("tcp/127.0.0.1:0",)
+
 
 def make_zenoh_config(
     connect: Sequence[str] = (),
-    listen: Sequence[str] = (),
+    listen: Sequence[str] = DEFAULT_LISTEN,
     multicast: bool = False,
     mode: str = "peer",
     config_file: str | None = None,
 ) -> zenoh.Config:
     """A Zenoh config with explicit endpoints and multicast scouting off (unless ``multicast=True``).
 
-    ``listen=[]`` means the session listens nowhere (zenoh's own default would be every interface).
+    ``listen`` defaults to :data:`DEFAULT_LISTEN`; ``listen=[]`` means the session listens nowhere (fine
+    for a direct link to a router or a listening peer; zenoh's own default would be every interface).
     ``config_file`` (json5, e.g. deploy/zenoh.json5) is loaded first; explicit arguments override it,
     except that empty ``connect``/``listen`` leave the file's endpoints alone.
     """
@@ -189,7 +195,7 @@ class ZenohTransport:
     def __init__(
         self,
         connect: Sequence[str] = (),
-        listen: Sequence[str] = (),
+        listen: Sequence[str] = DEFAULT_LISTEN,
         *,
         key_style: KeyStyle = "bridge",
         namespace: str = "",

@@ -49,7 +49,8 @@ def make_scan(beams: int, rng: float, wall: float | None, stamp: Time) -> LaserS
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description="Publish a LaserScan / goal / odom / estop over Zenoh by hand.")
     p.add_argument("--connect", action="append", default=None, help="endpoint (default tcp/127.0.0.1:7447)")
-    p.add_argument("--listen", action="append", default=[], help="endpoint to listen on (default none)")
+    p.add_argument("--listen", action="append", default=None,
+                   help="endpoint to listen on (default tcp/127.0.0.1:0, needed behind a router)")
     p.add_argument("--key-style", choices=["bridge", "rmw_zenoh"], default="bridge")
     p.add_argument("--namespace", default="")
     p.add_argument("--domain", type=int, default=0, help="ROS_DOMAIN_ID (rmw_zenoh style)")
@@ -68,7 +69,8 @@ def main(argv: list[str] | None = None) -> int:
     conf.insert_json5("mode", '"peer"')
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("connect/endpoints", json.dumps(a.connect or ["tcp/127.0.0.1:7447"]))
-    conf.insert_json5("listen/endpoints", json.dumps(a.listen))
+    # listen on loopback too: behind a router, Zenoh >= 1.9 peers only get data over direct peer links
+    conf.insert_json5("listen/endpoints", json.dumps(a.listen or ["tcp/127.0.0.1:0"]))
     session = zenoh.open(conf)
     try:
         pubs: dict[str, tuple[zenoh.Publisher, AttachmentSource]] = {}

@@ -58,16 +58,18 @@ def test_config_is_explicit_and_multicast_off() -> None:
     assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
     assert json.loads(cfg.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
     assert json.loads(cfg.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7448"]
-    assert json.loads(make_zenoh_config().get_json("listen/endpoints")) == []
+    assert json.loads(make_zenoh_config().get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
+    assert json.loads(make_zenoh_config(listen=[]).get_json("listen/endpoints")) == []
     assert json.loads(make_zenoh_config(multicast=True).get_json("scouting/multicast/enabled")) is True
     with pytest.raises(ValueError, match="endpoint"):
         make_zenoh_config(["127.0.0.1:7447"])
 
 
 def test_deploy_config_file_loads() -> None:
-    cfg = make_zenoh_config(config_file="deploy/zenoh.json5")
+    cfg = make_zenoh_config(listen=[], config_file="deploy/zenoh.json5")
     assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
     assert json.loads(cfg.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert json.loads(cfg.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
     cfg = make_zenoh_config(connect=["tcp/127.0.0.1:9000"], config_file="deploy/zenoh.json5")
     assert json.loads(cfg.get_json("connect/endpoints")) == ["tcp/127.0.0.1:9000"]
 
@@ -258,3 +260,21 @@ def test_rmw_style_announces_liveliness_tokens() -> None:
         assert wait_for(lambda: not any("/MS/" in k for k in seen))
     with ZenohTransport(listen=[]) as bridge_style:
         assert not bridge_style.announce
+
+
+@pytest.mark.parametrize("style", ["bridge", "rmw_zenoh"])
+def test_two_peers_behind_a_router(style: str) -> None:
+    """The deployed topology: a router on 7447-like port, runtime and sensor publisher both connect to it.
+    With the default loopback listener the peers find each other by gossip and data flows."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = zenoh.open(make_zenoh_config([], [ep], mode="router"))
+    try:
+        with ZenohTransport(connect=[ep], key_style=style) as rt, \
+                ZenohTransport(connect=[ep], key_style=style) as sensors:
+            got: list[Received[m.LaserScan]] = []
+            rt.subscribe_latest("scan", m.LaserScan, got.append)
+            pub = sensors.publisher("scan", m.LaserScan)
+            assert wait_for(lambda: (pub.put(scan(1)), bool(got))[1], timeout=10.0)
+            assert got[-1].msg == scan(1)
+    finally:
+        router.close()

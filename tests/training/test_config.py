@@ -1,0 +1,76 @@
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from hdlrm.training.config import ConfigError, HDLRMConfig, parse_override
+
+CONFIGS = Path(__file__).resolve().parents[2] / "training" / "configs"
+
+
+def test_paper_defaults():
+    c = HDLRMConfig()
+    assert (c.lr, c.replay_size, c.batch_size, c.gamma) == (1e-4, 100_000, 64, 0.95)
+    assert c.replay == "prioritized" and c.adaptive_reward and c.eta > 0
+
+
+def test_toml_round_trip(tmp_path):
+    c = HDLRMConfig(seed=7, actions=((0.0, 1.0), (0.5, -0.5)), env_types=("maze",), image="depth", eta=0.0)
+    p = tmp_path / "c.toml"
+    p.write_text(c.to_toml())
+    back = HDLRMConfig.from_toml(p)
+    assert back == c
+    assert back.to_dict() == c.to_dict()
+
+
+def test_partial_file_overrides_only_given_fields(tmp_path):
+    p = tmp_path / "c.toml"
+    p.write_text("# comment\nbatch_size = 32\nreplay = 'uniform'\n")
+    c = HDLRMConfig.from_toml(p, {"seed": 3})
+    assert (c.batch_size, c.replay, c.seed, c.gamma) == (32, "uniform", 3, 0.95)
+
+
+@pytest.mark.parametrize(
+    "text, needle",
+    [
+        ("batch_sise = 32", "unknown config key 'batch_sise'"),
+        ("gamma = 'high'", "config key 'gamma'"),
+        ("n_envs = 2.5", "config key 'n_envs'"),
+        ("replay = 'lifo'", "replay must be"),
+        ("seed = 1000000", "seed must be"),
+        ("gamma = [", "not valid TOML"),
+    ],
+)
+def test_bad_config_is_a_clear_error(tmp_path, text, needle):
+    p = tmp_path / "c.toml"
+    p.write_text(text + "\n")
+    with pytest.raises(ConfigError) as e:
+        HDLRMConfig.from_toml(p)
+    assert needle in str(e.value) and "\n" not in str(e.value)
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        HDLRMConfig.from_toml(tmp_path / "nope.toml")
+
+
+def test_parse_override():
+    assert parse_override("total_steps=2000") == ("total_steps", 2000)
+    assert parse_override("replay=uniform") == ("replay", "uniform")
+    assert parse_override("env_types=['maze','hall']") == ("env_types", ["maze", "hall"])
+    with pytest.raises(ConfigError):
+        parse_override("total_steps")
+
+
+@pytest.mark.parametrize("path", sorted(CONFIGS.glob("*.toml")), ids=lambda p: p.name)
+def test_shipped_configs_load(path):
+    c = HDLRMConfig.from_toml(path)
+    c.validate()
+
+
+def test_shipped_configs_exist():
+    names = {p.name for p in CONFIGS.glob("*.toml")}
+    assert {"hdlrm.toml", "dqn_baseline.toml", "hdlrm_rgbd.toml"} <= names
+    base = HDLRMConfig.from_toml(CONFIGS / "dqn_baseline.toml")
+    assert base.eta == 0 and base.replay == "uniform" and not base.adaptive_reward

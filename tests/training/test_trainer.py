@@ -1,0 +1,54 @@
+from __future__ import annotations
+
+import csv
+import dataclasses
+
+import torch
+from training_stub import stub_factory
+
+from hdlrm.training.trainer import Trainer
+
+
+def _params(trainer: Trainer) -> list[torch.Tensor]:
+    return [p.detach().clone() for p in trainer.net.parameters()]
+
+
+def test_same_seed_same_parameters(tmp_path, tiny_cfg):
+    runs = []
+    for name, seed in (("a", 5), ("b", 5), ("c", 6)):
+        cfg = dataclasses.replace(tiny_cfg, seed=seed)
+        t = Trainer(cfg, tmp_path / name, env_factory=stub_factory, tensorboard=False, progress=False)
+        t.train()
+        runs.append(_params(t))
+    assert all(torch.equal(x, y) for x, y in zip(runs[0], runs[1], strict=True))
+    assert not all(torch.equal(x, y) for x, y in zip(runs[0], runs[2], strict=True))
+
+
+def test_outputs_logs_checkpoints_and_resume(tmp_path, tiny_cfg):
+    cfg = dataclasses.replace(tiny_cfg, replay="uniform", n_step=3, eta=0.0, double_dqn=False)
+    t = Trainer(cfg, tmp_path / "r", env_factory=stub_factory, tensorboard=True, progress=False)
+    st = t.train()
+    out = tmp_path / "r"
+    assert st.step >= cfg.total_steps and st.episodes > 0
+    for f in ("config.toml", "progress.csv", "eval.csv", "checkpoints/latest.pt", "checkpoints/best.pt"):
+        assert (out / f).exists(), f
+    assert any((out / "tb").iterdir())
+    rows = list(csv.DictReader(open(out / "progress.csv")))
+    assert len(rows) == cfg.total_steps // cfg.log_every and float(rows[-1]["updates"]) > 0
+    assert rows[-1]["loss"] != "" and rows[-1]["epsilon"] != ""
+    ev = list(csv.DictReader(open(out / "eval.csv")))
+    assert ev and 0.0 <= float(ev[-1]["sr"]) <= 1.0
+    # resume continues the same run to a larger budget
+    cfg2 = dataclasses.replace(cfg, total_steps=600)
+    t2 = Trainer(cfg2, out, env_factory=stub_factory, tensorboard=False, progress=False)
+    st2 = t2.train(resume=True)
+    assert st2.resumes == 1 and st2.step >= 600 and t2.agent.n_updates > t.agent.n_updates
+    assert len(list(csv.DictReader(open(out / "progress.csv")))) == 600 // cfg.log_every
+
+
+def test_plot(tmp_path, tiny_cfg):
+    from hdlrm.training.plotting import plot_run
+
+    Trainer(tiny_cfg, tmp_path, env_factory=stub_factory, tensorboard=False, progress=False).train()
+    png = plot_run(tmp_path)
+    assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"

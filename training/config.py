@@ -1,0 +1,280 @@
+"""Every hyperparameter of an HDLRM training run, in one dataclass, loadable from TOML.
+
+The defaults are the paper's where it gives them (Adam 1e-4, replay 1e5, batch 64, gamma 0.95, eq. 6
+adaptive reward); everything else is documented per field. A TOML file overrides any subset of fields by
+name (top-level keys); an unknown key is an error, so a typo never silently trains the wrong thing.
+``base = "hdlrm.toml"`` in a file inherits another config (ablations change one thing from the shipped one).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, get_args, get_origin, get_type_hints
+
+import tomllib
+
+from hdlrm.runtime.model_meta import ImageSpec, ScanSpec, StateSpec
+
+
+class ConfigError(ValueError):
+    """A config file or override is invalid. The message is one line."""
+
+
+def default_actions() -> tuple[tuple[float, float], ...]:
+    """(v m/s, omega rad/s) table: 4 forward speeds x 5 turn rates, plus turning on the spot both ways.
+
+    Reversing is left out on purpose: the 360 deg LiDAR sees behind, but backing into a crowd is never
+    what the metrics reward, and a smaller table learns faster.
+    """
+    table = [(v, w) for v in (0.2, 0.4, 0.6, 0.8) for w in (-1.2, -0.6, 0.0, 0.6, 1.2)]
+    return tuple([(0.0, -1.2), (0.0, 1.2)] + table)
+
+
+@dataclass
+class HDLRMConfig:
+    # --- run ------------------------------------------------------------------------------------------
+    #: Master seed: network init, exploration, replay sampling and the simulator's training episodes.
+    #: Training seeds must stay below 1_000_000 (evaluation seeds start there, see docs/metrics.md).
+    seed: int = 0
+    #: torch intra-op threads (the machine has 2 cores shared by everyone).
+    torch_threads: int = 1
+    #: torch.use_deterministic_algorithms (warn-only where an op has no deterministic kernel).
+    deterministic: bool = True
+    #: Model name/version written into the ONNX metadata.
+    model_name: str = "hdlrm-lidar"
+    model_version: str = "1"
+
+    # --- environment --------------------------------------------------------------------------------
+    n_envs: int = 16
+    #: Environment types of the training mix; envs are assigned round-robin (one type per env slot).
+    env_types: tuple[str, ...] = ("structured", "semi", "dynamic")
+    control_period_s: float = 0.1
+    #: Discrete (v, omega) command table = the DQN's actions.
+    actions: tuple[tuple[float, float], ...] = field(default_factory=default_actions)
+    #: LiDAR bins and history frames (newest first) fed to the 1D CNN; history_stride_s = control period.
+    scan_beams: int = 180
+    scan_history: int = 3
+    #: Optional camera branch: "" (LiDAR only), "depth" or "rgbd" (128 x 128).
+    image: str = ""
+    image_size: int = 128
+
+    # --- reward (eq. 5-6 are computed by the simulator; this selects adaptive vs fixed weights) --------
+    #: True: alpha = 1 + 0.3 rho, beta = 1 + 0.2 sigma_v^2, lambda = 0.5 (1 + rho) (eq. 6);
+    #: False: the fixed-weight ablation alpha = beta = 1, lambda = 0.5.
+    adaptive_reward: bool = True
+
+    # --- schedule -----------------------------------------------------------------------------------
+    #: Total environment steps (transitions over all envs).
+    total_steps: int = 300_000
+    #: Transitions collected before the first gradient update.
+    learning_starts: int = 5_000
+    #: Gradient steps are taken every ``train_freq`` vector steps (each vector step = n_envs transitions).
+    train_freq: int = 1
+    gradient_steps: int = 1
+
+    # --- DQN ----------------------------------------------------------------------------------------
+    lr: float = 1e-4
+    adam_eps: float = 1e-8
+    batch_size: int = 64
+    gamma: float = 0.95
+    #: Hard target sync every ``target_update_period`` gradient steps when tau == 1, else Polyak
+    #: averaging phi- <- tau phi + (1 - tau) phi- after every gradient step.
+    target_update_period: int = 1_000
+    tau: float = 1.0
+    double_dqn: bool = True
+    dueling: bool = True
+    n_step: int = 1
+    #: "huber" (smooth L1, delta = huber_delta) or "mse" (eq. 4 as written).
+    loss: str = "huber"
+    huber_delta: float = 1.0
+    #: Global grad-norm clip (0 = off).
+    max_grad_norm: float = 10.0
+    #: eq. 7: weight of the gradient penalty eta * ||d Q(s,a) / d z||^2 (0 = off).
+    eta: float = 1e-3
+
+    # --- exploration (linear epsilon decay over a fraction of total_steps) ---------------------------
+    eps_start: float = 1.0
+    eps_end: float = 0.05
+    eps_decay_fraction: float = 0.3
+
+    # --- replay ("dynamic memory") ------------------------------------------------------------------
+    replay_size: int = 100_000
+    #: "prioritized" (proportional PER with a sum tree) or "uniform".
+    replay: str = "prioritized"
+    per_alpha: float = 0.6
+    per_beta_start: float = 0.4
+    #: beta anneals linearly to 1 over the whole run.
+    per_beta_end: float = 1.0
+    per_eps: float = 1e-3
+
+    # --- network ------------------------------------------------------------------------------------
+    conv_channels: tuple[int, ...] = (16, 32, 32)
+    scan_feat: int = 256
+    state_feat: int = 64
+    image_feat: int = 128
+    z_dim: int = 256
+    head_hidden: int = 128
+    #: Head activation: 'elu' (smooth, so eq. 7's penalty also trains perception), 'relu' or 'silu'.
+    head_activation: str = "elu"
+
+    # --- evaluation / logging -----------------------------------------------------------------------
+    #: Periodic greedy evaluation every ``eval_every`` env steps on validation seeds (not the test seeds),
+    #: ``eval_episodes`` per env type; the best checkpoint is chosen on it.
+    eval_every: int = 25_000
+    eval_episodes: int = 30
+    #: Validation sim seed: episode_seed("train", 333_000, k) = 999_000 + k, inside the training range
+    #: (< 1_000_000) but apart from the training episodes of seeds 0-8 (s * 100_003 + k) and from test seeds.
+    eval_seed: int = 333_000
+    log_every: int = 2_000
+    checkpoint_every: int = 25_000
+
+    # ------------------------------------------------------------------------------------------------
+    def validate(self) -> None:
+        def need(ok: bool, msg: str) -> None:
+            if not ok:
+                raise ConfigError(msg)
+
+        need(0 <= self.seed < 1_000_000, f"seed must be in [0, 1_000_000) (got {self.seed})")
+        need(self.n_envs >= 1, "n_envs must be >= 1")
+        need(len(self.env_types) >= 1, "env_types must name at least one environment type")
+        need(len(self.actions) >= 2, "actions needs at least two (v, omega) pairs")
+        for a in self.actions:
+            need(len(a) == 2 and all(math.isfinite(x) for x in a), f"action {a} is not a finite (v, omega) pair")
+        need(self.scan_history >= 1 and self.scan_beams >= 8, "scan_history >= 1 and scan_beams >= 8")
+        need(self.image in ("", "depth", "rgbd"), f"image must be '', 'depth' or 'rgbd' (got '{self.image}')")
+        need(0 < self.gamma < 1, "gamma must be in (0, 1)")
+        need(self.lr > 0 and self.batch_size >= 1, "lr > 0 and batch_size >= 1")
+        need(0 < self.tau <= 1, "tau must be in (0, 1]")
+        need(self.target_update_period >= 1, "target_update_period must be >= 1")
+        need(self.n_step >= 1, "n_step must be >= 1")
+        need(self.loss in ("huber", "mse"), f"loss must be 'huber' or 'mse' (got '{self.loss}')")
+        need(self.eta >= 0, "eta must be >= 0")
+        need(self.replay in ("prioritized", "uniform"), f"replay must be 'prioritized' or 'uniform' ({self.replay})")
+        need(self.replay_size >= self.batch_size, "replay_size must be >= batch_size")
+        need(0 <= self.eps_end <= self.eps_start <= 1, "need 0 <= eps_end <= eps_start <= 1")
+        need(0 < self.eps_decay_fraction <= 1, "eps_decay_fraction must be in (0, 1]")
+        need(self.train_freq >= 1 and self.gradient_steps >= 0, "train_freq >= 1, gradient_steps >= 0")
+        need(self.total_steps >= 1 and self.learning_starts >= 0, "total_steps >= 1, learning_starts >= 0")
+        need(self.head_activation in ("relu", "elu", "silu"), f"head_activation '{self.head_activation}' unknown")
+        need(len(self.conv_channels) >= 1, "conv_channels needs at least one layer")
+        need(self.eval_seed + 100_000 <= 1_000_000, "eval_seed must leave room below 1_000_000")
+
+    # --- derived specs (what the ONNX metadata will declare) -------------------------------------------
+    def scan_spec(self) -> ScanSpec:
+        return ScanSpec(beams=self.scan_beams, history=self.scan_history, history_stride_s=self.control_period_s)
+
+    def state_spec(self) -> StateSpec:
+        return StateSpec()
+
+    def image_spec(self) -> ImageSpec | None:
+        if not self.image:
+            return None
+        return ImageSpec(kind=self.image, height=self.image_size, width=self.image_size)
+
+    # --- (de)serialisation -----------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["actions"] = [list(a) for a in self.actions]
+        d["env_types"] = list(self.env_types)
+        d["conv_channels"] = list(self.conv_channels)
+        return d
+
+    def to_toml(self) -> str:
+        lines = []
+        for k, v in self.to_dict().items():
+            lines.append(f"{k} = {_toml_value(v)}")
+        return "\n".join(lines) + "\n"
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], base: HDLRMConfig | None = None) -> HDLRMConfig:
+        cfg = dataclasses.replace(base) if base is not None else cls()
+        hints = get_type_hints(cls)
+        known = {f.name for f in fields(cls)}
+        for key, value in d.items():
+            if key not in known:
+                close = [k for k in known if k.startswith(key[:4])]
+                hint = f" (did you mean {', '.join(sorted(close))}?)" if close else ""
+                raise ConfigError(f"unknown config key '{key}'{hint}")
+            setattr(cfg, key, _coerce(key, value, hints[key]))
+        cfg.validate()
+        return cfg
+
+    @classmethod
+    def from_toml(cls, path: str | Path, overrides: dict[str, Any] | None = None, _depth: int = 0) -> HDLRMConfig:
+        p = Path(path)
+        try:
+            data = tomllib.loads(p.read_text())
+        except FileNotFoundError as e:
+            raise ConfigError(f"config file not found: {p}") from e
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"config file {p} is not valid TOML: {e}") from e
+        # ``base = "other.toml"`` (relative to this file) inherits every field from another config first.
+        base_name = data.pop("base", None)
+        base_cfg = None
+        if base_name is not None:
+            if not isinstance(base_name, str):
+                raise ConfigError(f"config {p}: 'base' must be a file name")
+            if _depth > 8:
+                raise ConfigError(f"config {p}: 'base' chain too deep (a cycle?)")
+            base_cfg = cls.from_toml(p.parent / base_name, _depth=_depth + 1)
+        data.update(overrides or {})
+        return cls.from_dict(data, base=base_cfg)
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """'key=value' (value in TOML syntax, bare words taken as strings) -> (key, value)."""
+    if "=" not in text:
+        raise ConfigError(f"override '{text}' must look like key=value")
+    key, raw = (s.strip() for s in text.split("=", 1))
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key, value
+
+
+def _coerce(key: str, value: Any, hint: Any) -> Any:
+    origin = get_origin(hint)
+    try:
+        if hint is bool:
+            if not isinstance(value, bool):
+                raise TypeError("expected true/false")
+            return value
+        if hint is int:
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise TypeError("expected an integer")
+            return value
+        if hint is float:
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise TypeError("expected a number")
+            return float(value)
+        if hint is str:
+            if not isinstance(value, str):
+                raise TypeError("expected a string")
+            return value
+        if origin is tuple:
+            args = get_args(hint)
+            if not isinstance(value, (list, tuple)):
+                raise TypeError("expected a list")
+            inner = args[0]
+            if get_origin(inner) is tuple:  # actions: list of [v, omega]
+                return tuple(tuple(float(x) for x in pair) for pair in value)
+            return tuple(inner(x) for x in value)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"config key '{key}': {e} (got {value!r})") from e
+    raise ConfigError(f"config key '{key}' has unsupported type {hint}")
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")

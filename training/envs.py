@@ -1,0 +1,68 @@
+"""The vector-environment interface training needs, and the factory for the fast simulator.
+
+Training codes against :class:`VecEnv` (the API of ``hdlrm.sim_bridge.fastsim.VecNavSim``), so tests can
+plug in a tiny stand-in and the trainer never imports the simulator at module import time.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol
+
+import numpy as np
+
+from .config import HDLRMConfig
+
+Obs = dict[str, np.ndarray]
+
+
+class VecEnv(Protocol):
+    n_envs: int
+
+    def reset(self, seed: int | None = None) -> Obs: ...
+
+    def step(self, actions: np.ndarray) -> tuple[Obs, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]: ...
+
+
+#: (config, n_envs, env types one per env, seed) -> VecEnv
+EnvFactory = Callable[[HDLRMConfig, int, Sequence[str], int], VecEnv]
+
+
+def env_type_slots(types: Sequence[str], n_envs: int) -> list[str]:
+    """Round-robin assignment of env types to env slots (an even mix)."""
+    return [types[i % len(types)] for i in range(n_envs)]
+
+
+def make_fastsim(cfg: HDLRMConfig, n_envs: int, env_types: Sequence[str], seed: int) -> VecEnv:
+    from hdlrm.sim_bridge.fastsim import VecNavSim
+    from hdlrm.sim_bridge.reward import RewardConfig
+
+    return VecNavSim(
+        n_envs,
+        list(env_types),
+        seed,
+        actions=list(cfg.actions),
+        scan_spec=cfg.scan_spec(),
+        state_spec=cfg.state_spec(),
+        image=cfg.image_spec(),
+        control_period_s=cfg.control_period_s,
+        reward=RewardConfig(adaptive=cfg.adaptive_reward),
+    )
+
+
+def true_next_obs(obs: Obs, info: dict[str, Any], done: np.ndarray) -> Obs:
+    """s' for every row: the returned obs, except rows that ended, whose s' is ``info['final_obs']``.
+
+    ``final_obs`` may hold full (N, ...) arrays or only the ended rows in order; both are accepted.
+    """
+    if not done.any():
+        return obs
+    final = info["final_obs"]
+    out = {}
+    n_done = int(done.sum())
+    for k, v in obs.items():
+        f = np.asarray(final[k])
+        nv = v.copy()
+        nv[done] = f[done] if f.shape[0] == len(done) and f.shape[0] != n_done else f
+        out[k] = nv
+    return out

@@ -1,0 +1,299 @@
+"""`hdlrm-export CHECKPOINT --out policy.onnx [--int8]`: a checked ONNX policy for the runtime.
+
+Steps: rebuild the network from the checkpoint; record >= 1000 observations by rolling the policy out in
+the fast simulator; export with torch.onnx (opset 17, dynamic batch); onnx.checker; compare ONNX Runtime
+with PyTorch on every recorded observation (max |dQ| <= 1e-4 and identical argmax) and refuse to write
+anything if they disagree; then write the runtime's metadata (hdlrm.runtime.model_meta.PolicyMetadata)
+with the sha256 of the serialized graph. ``--int8`` also writes ``<out>.int8.onnx``, statically quantized
+(QDQ, calibrated on the recorded observations) and reports its argmax agreement with the float model.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import pickle
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+
+from hdlrm.runtime.model_meta import (
+    INPUT_IMAGE,
+    INPUT_SCAN,
+    INPUT_STATE,
+    METADATA_KEY,
+    OUTPUT_Q,
+    PolicyMetadata,
+    weights_sha256,
+)
+from hdlrm.runtime.policy import session_options
+
+from .config import ConfigError, HDLRMConfig
+from .envs import EnvFactory, env_type_slots, make_fastsim
+from .networks import HDLRMNet, build_network
+
+OPSET = 17
+#: Observations for the parity check / calibration come from this seed range (training range, apart from
+#: training episodes and validation).
+RECORD_SEED = 950_000
+
+
+class ExportError(RuntimeError):
+    """Export refused. The message is one line."""
+
+
+@dataclass
+class Parity:
+    n: int
+    max_abs_dq: float
+    argmax_agree: float
+
+    @property
+    def ok(self) -> bool:
+        return self.argmax_agree == 1.0
+
+    def line(self) -> str:
+        return (
+            f"{self.n} observations: max |dQ| = {self.max_abs_dq:.3g}, argmax agreement {100 * self.argmax_agree:.2f} %"
+        )
+
+
+def load_checkpoint(path: str | Path) -> tuple[HDLRMConfig, HDLRMNet, dict[str, Any]]:
+    p = Path(path)
+    if not p.is_file():
+        raise ExportError(f"checkpoint not found: {p}")
+    try:
+        d = torch.load(p, map_location="cpu", weights_only=False)
+        cfg = HDLRMConfig.from_dict(d["config"])
+        net = build_network(cfg)
+        net.load_state_dict(d["agent"]["online"])
+    except (KeyError, RuntimeError, ValueError, EOFError, pickle.UnpicklingError, ConfigError) as e:
+        raise ExportError(f"{p} is not a usable hdlrm checkpoint: {' '.join(str(e).split())[:200]}") from None
+    net.eval()
+    return cfg, net, dict(d.get("provenance", {}))
+
+
+@torch.no_grad()
+def record_observations(
+    net: HDLRMNet,
+    cfg: HDLRMConfig,
+    n_obs: int,
+    seed: int = RECORD_SEED,
+    factory: EnvFactory | None = None,
+    epsilon: float = 0.1,
+) -> dict[str, np.ndarray]:
+    """Roll the policy out (epsilon-greedy, for variety) and keep every observation it saw."""
+    factory = factory or make_fastsim
+    n_envs = min(max(1, cfg.n_envs), n_obs)
+    env = factory(cfg, n_envs, env_type_slots(cfg.env_types, n_envs), seed)
+    obs = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    kept: dict[str, list[np.ndarray]] = {k: [] for k in obs}
+    total = 0
+    while total < n_obs:
+        for k, v in obs.items():
+            kept[k].append(np.asarray(v, dtype=np.float32).copy())
+        total += n_envs
+        inputs = [torch.as_tensor(obs["scan"]), torch.as_tensor(obs["state"])]
+        if "image" in obs:
+            inputs.append(torch.as_tensor(obs["image"]))
+        a = net(*inputs).argmax(dim=1).numpy()
+        a = np.where(rng.random(n_envs) < epsilon, rng.integers(0, len(cfg.actions), n_envs), a)
+        obs, *_ = env.step(a)
+    return {k: np.concatenate(v)[:n_obs] for k, v in kept.items()}
+
+
+def input_names(net: HDLRMNet) -> list[str]:
+    return [INPUT_SCAN, INPUT_STATE] + ([INPUT_IMAGE] if net.has_image else [])
+
+
+def to_onnx_bytes(net: HDLRMNet, cfg: HDLRMConfig) -> bytes:
+    """Legacy TorchScript exporter (needs no onnxscript), opset 17, dynamic batch dimension."""
+    net.eval()
+    args: list[torch.Tensor] = [torch.zeros(1, cfg.scan_history, cfg.scan_beams), torch.zeros(1, 5)]
+    spec = cfg.image_spec()
+    if spec is not None:
+        args.append(torch.zeros(1, spec.channels, spec.height, spec.width))
+    names = input_names(net)
+    buf = io.BytesIO()
+    torch.onnx.export(
+        net,
+        tuple(args),
+        buf,
+        input_names=names,
+        output_names=[OUTPUT_Q],
+        opset_version=OPSET,
+        dynamic_axes={k: {0: "N"} for k in names + [OUTPUT_Q]},
+        dynamo=False,
+        do_constant_folding=True,
+    )
+    return buf.getvalue()
+
+
+def ort_q(model_bytes: bytes, obs: dict[str, np.ndarray], names: list[str], batch: int = 256) -> np.ndarray:
+    sess = ort.InferenceSession(model_bytes, session_options(1), providers=["CPUExecutionProvider"])
+    n = len(obs[INPUT_SCAN])
+    out = [sess.run([OUTPUT_Q], {k: obs[k][i : i + batch] for k in names})[0] for i in range(0, n, batch)]
+    return np.concatenate(out)
+
+
+@torch.no_grad()
+def torch_q(net: HDLRMNet, obs: dict[str, np.ndarray], names: list[str], batch: int = 256) -> np.ndarray:
+    n = len(obs[INPUT_SCAN])
+    out = [net(*(torch.as_tensor(obs[k][i : i + batch]) for k in names)).numpy() for i in range(0, n, batch)]
+    return np.concatenate(out)
+
+
+def compare(q_ref: np.ndarray, q_test: np.ndarray) -> Parity:
+    return Parity(len(q_ref), float(np.abs(q_ref - q_test).max()), float(np.mean(q_ref.argmax(1) == q_test.argmax(1))))
+
+
+def build_metadata(
+    cfg: HDLRMConfig, digest: str, provenance: dict[str, Any], version_suffix: str = ""
+) -> PolicyMetadata:
+    meta = PolicyMetadata(
+        actions=tuple(tuple(a) for a in cfg.actions),  # type: ignore[misc]
+        scan=cfg.scan_spec(),
+        state=cfg.state_spec(),
+        image=cfg.image_spec(),
+        control_period_s=cfg.control_period_s,
+        model_name=cfg.model_name,
+        model_version=cfg.model_version + version_suffix,
+        weights_sha256=digest,
+        training=provenance,
+    )
+    meta.validate()
+    return meta
+
+
+def attach_metadata(model_bytes: bytes, meta_for_digest: Any) -> tuple[bytes, str]:
+    """Digest the graph of the serialized model, add the metadata, re-serialize; check the digest held."""
+    digest = weights_sha256(model_bytes)
+    meta: PolicyMetadata = meta_for_digest(digest)
+    model = onnx.load_from_string(model_bytes)
+    del model.metadata_props[:]
+    entry = model.metadata_props.add()
+    entry.key, entry.value = METADATA_KEY, meta.to_json()
+    final = model.SerializeToString()
+    if weights_sha256(final) != digest:
+        raise ExportError("graph bytes changed while adding metadata (protobuf re-serialization); refusing")
+    return final, digest
+
+
+def export_policy(
+    net: HDLRMNet,
+    cfg: HDLRMConfig,
+    out: str | Path,
+    obs: dict[str, np.ndarray],
+    provenance: dict[str, Any],
+    tol: float = 1e-4,
+) -> tuple[Parity, str]:
+    """Export + check + write. Raises :class:`ExportError` (and writes nothing) if the check fails."""
+    names = input_names(net)
+    n_obs = len(obs[INPUT_SCAN])
+    raw = to_onnx_bytes(net, cfg)
+    try:
+        onnx.checker.check_model(onnx.load_from_string(raw), full_check=True)
+    except onnx.checker.ValidationError as e:
+        raise ExportError(f"onnx.checker rejected the export: {' '.join(str(e).split())[:200]}") from None
+    parity = compare(torch_q(net, obs, names), ort_q(raw, obs, names))
+    if parity.max_abs_dq > tol or not parity.ok:
+        raise ExportError(
+            f"ONNX Runtime disagrees with PyTorch on {parity.line()} (limit {tol:g}, argmax 100 %); "
+            "refusing to write the model"
+        )
+    prov = dict(provenance)
+    prov.update(
+        export_parity={"observations": n_obs, "max_abs_dq": parity.max_abs_dq},
+        opset=OPSET,
+        exported_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    )
+    final, digest = attach_metadata(raw, lambda d: build_metadata(cfg, d, prov))
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(out.suffix + ".tmp")
+    tmp.write_bytes(final)
+    tmp.replace(out)
+    return parity, digest
+
+
+def export_int8(
+    float_model: Path, cfg: HDLRMConfig, out: Path, obs: dict[str, np.ndarray], provenance: dict[str, Any]
+) -> Parity:
+    """Static QDQ int8 quantization calibrated on recorded observations; returns agreement with float."""
+    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+
+    model = onnx.load(str(float_model))
+    names = [i.name for i in model.graph.input]
+
+    class Reader(CalibrationDataReader):
+        def __init__(self) -> None:
+            n = len(obs[INPUT_SCAN])
+            self.it = iter([{k: obs[k][i : i + 32] for k in names} for i in range(0, min(n, 512), 32)])
+
+        def get_next(self) -> dict[str, np.ndarray] | None:
+            return next(self.it, None)
+
+    with tempfile.TemporaryDirectory() as td:
+        src, dst = Path(td) / "f.onnx", Path(td) / "q.onnx"
+        del model.metadata_props[:]
+        onnx.save(model, str(src))
+        quantize_static(
+            str(src),
+            str(dst),
+            Reader(),
+            quant_format=QuantFormat.QDQ,
+            per_channel=True,
+            activation_type=QuantType.QInt8,
+            weight_type=QuantType.QInt8,
+        )
+        qbytes = dst.read_bytes()
+    parity = compare(ort_q(float_model.read_bytes(), obs, names), ort_q(qbytes, obs, names))
+    prov = dict(provenance, int8={"argmax_agreement_vs_float": parity.argmax_agree, "max_abs_dq": parity.max_abs_dq})
+    final, _ = attach_metadata(qbytes, lambda d: build_metadata(cfg, d, prov, "-int8"))
+    out.write_bytes(final)
+    return parity
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="hdlrm-export", description="Export an hdlrm-train checkpoint to a checked ONNX policy."
+    )
+    ap.add_argument("checkpoint", help="checkpoint .pt (e.g. runs/NAME/checkpoints/best.pt)")
+    ap.add_argument("--out", required=True, help="output policy.onnx")
+    ap.add_argument("--int8", action="store_true", help="also write <out>.int8.onnx (static QDQ quantization)")
+    ap.add_argument("--observations", type=int, default=1000, help="recorded observations to compare on (>= 1000)")
+    ap.add_argument("--seed", type=int, default=RECORD_SEED, help="sim seed for recording observations")
+    ap.add_argument("--tolerance", type=float, default=1e-4, help="max |dQ| allowed (default 1e-4)")
+    args = ap.parse_args(argv)
+    try:
+        if args.observations < 1000:
+            raise ExportError("--observations must be >= 1000")
+        cfg, net, prov = load_checkpoint(args.checkpoint)
+        torch.set_num_threads(1)
+        obs = record_observations(net, cfg, args.observations, args.seed)
+        prov["checkpoint"] = str(args.checkpoint)
+        parity, digest = export_policy(net, cfg, args.out, obs, prov, args.tolerance)
+        print(f"wrote {args.out}: {parity.line()}; weights sha256 {digest}")
+        if args.int8:
+            qpath = Path(args.out).with_suffix(".int8.onnx")
+            qp = export_int8(Path(args.out), cfg, qpath, obs, prov)
+            print(f"wrote {qpath}: int8 vs float {qp.line()}")
+            print(json.dumps({"int8_argmax_agreement": qp.argmax_agree}))
+    except ExportError as e:
+        print(f"hdlrm-export: error: {e}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

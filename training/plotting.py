@@ -1,0 +1,53 @@
+"""Training curves as PNG from a run's progress.csv / eval.csv (matplotlib, Agg backend)."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+
+def _read(path: Path) -> dict[str, list[float]]:
+    cols: dict[str, list[float]] = {}
+    if not path.exists():
+        return cols
+    with open(path, newline="") as f:
+        for row in csv.DictReader(f):
+            for k, v in row.items():
+                try:
+                    cols.setdefault(k, []).append(float(v) if v not in ("", None) else float("nan"))
+                except ValueError:
+                    pass
+    return cols
+
+
+def plot_run(run_dir: str | Path, out_png: str | Path | None = None, title: str | None = None) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    run = Path(run_dir)
+    prog, ev = _read(run / "progress.csv"), _read(run / "eval.csv")
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7))
+    panels = [
+        (axes[0, 0], prog, ["ep_return"], "episode return (last 100)"),
+        (axes[0, 1], ev, [k for k in ev if k.startswith("sr")], "validation success rate"),
+        (axes[1, 0], prog, ["td_loss", "grad_penalty"], "loss"),
+        (axes[1, 1], prog, ["q_mean", "epsilon"], "mean Q(s,a) / epsilon"),
+    ]
+    for ax, data, keys, name in panels:
+        for k in keys:
+            if k in data and "step" in data:
+                ax.plot(data["step"], data[k], label=k)
+        ax.set_title(name)
+        ax.set_xlabel("env steps")
+        ax.grid(alpha=0.3)
+        if keys:
+            ax.legend(fontsize=8)
+    axes[1, 0].set_yscale("log")
+    fig.suptitle(title or run.name)
+    fig.tight_layout()
+    out = Path(out_png) if out_png else run / "curves.png"
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out

@@ -199,7 +199,11 @@ def run_episodes(
 
 
 def _sim_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="hdlrm-runtime --sim", add_help=False)
+    p = argparse.ArgumentParser(prog="hdlrm-runtime --model M --sim", add_help=False)
+    p.add_argument("--env-type", default="structured", choices=[*ENV_TYPES, "all"])
+    p.add_argument("--episodes", type=int, default=5)
+    p.add_argument("--seed", type=int, default=0, help="evaluation seed offset S: scenario seeds 1e6 + S + k")
+    p.add_argument("--json", type=Path, help="write the hdlrm-eval JSON records here")
     p.add_argument("--physics-hz", type=float, default=240.0)
     p.add_argument("--sensor-hz", type=float, default=30.0)
     p.add_argument("--no-lidar-noise", action="store_true")
@@ -213,50 +217,42 @@ def _average(rows: list[dict[str, Any]], label: str, seed: int) -> dict[str, Any
 
 
 def run_from_runtime_cli(args: argparse.Namespace, argv: Sequence[str] = ()) -> int:
-    """Entry point ``hdlrm.sim_backends:pybullet``. ``args``: the runtime's parsed CLI (model, config,
-    env_type, episodes, seed, json); ``argv``: what it did not parse (the options of :func:`_sim_parser`)."""
-    extra, unknown = _sim_parser().parse_known_args(list(argv))
-    if unknown:
-        print(f"hdlrm-runtime --sim: unknown option(s) {' '.join(unknown)}", file=sys.stderr)
-        return 2
-    env_type = getattr(args, "env_type", None) or "structured"
-    episodes = int(getattr(args, "episodes", None) or 5)
-    seed = int(getattr(args, "seed", None) or 0)
-    if episodes < 1:
+    """Entry point ``hdlrm.sim_backends:pybullet``. ``args``: the runtime's parsed CLI (its ``policy`` and
+    ``runtime_config`` already loaded and checked, or ``model`` / ``config`` paths); ``argv``: what it did not
+    parse, i.e. the options of :func:`_sim_parser` (--env-type, --episodes, --seed, --json, ...)."""
+    try:
+        sim = _sim_parser().parse_args(list(argv))
+    except SystemExit as e:  # argparse already printed the one-line reason
+        return int(e.code or 2)
+    if sim.episodes < 1:
         print("hdlrm-runtime --sim: --episodes must be >= 1", file=sys.stderr)
         return 2
-    types = list(ENV_TYPES) if env_type == "all" else [env_type]
-    if any(t not in ENV_TYPES for t in types):
-        print(f"hdlrm-runtime --sim: unknown env type '{env_type}' ({', '.join(ENV_TYPES)} or all)", file=sys.stderr)
-        return 2
+    types = list(ENV_TYPES) if sim.env_type == "all" else [sim.env_type]
     try:
-        base = load_config(getattr(args, "config", None))
-        if getattr(args, "budget_ms", None) is not None:
-            base = replace(base, control=replace(base.control, budget_ms=float(args.budget_ms)))
-        policy = OnnxPolicy(args.model)
+        base = getattr(args, "runtime_config", None) or load_config(getattr(args, "config", None))
+        policy = getattr(args, "policy", None) or OnnxPolicy(args.model)
     except (ConfigError, PolicyLoadError) as e:
-        print(f"hdlrm-runtime: {e}", file=sys.stderr)
+        print(f"hdlrm-runtime: error: {e}", file=sys.stderr)
         return 2
     label = Path(args.model).stem
-    print(f"sim-in-the-loop: {policy.describe()}; pybullet {extra.physics_hz:g} Hz physics, "
-          f"{extra.sensor_hz:g} Hz sensors, virtual CAN", flush=True)
+    print(f"sim-in-the-loop: {policy.describe()}; pybullet {sim.physics_hz:g} Hz physics, "
+          f"{sim.sensor_hz:g} Hz sensors, virtual CAN", flush=True)
     rows, extra_cols = [], {}
-    kw = dict(physics_hz=extra.physics_hz, sensor_hz=extra.sensor_hz, lidar_noise=not extra.no_lidar_noise)
+    kw = dict(physics_hz=sim.physics_hz, sensor_hz=sim.sensor_hz, lidar_noise=not sim.no_lidar_noise)
     for t in types:
         recs, stats = run_episodes(
-            policy, t, episodes, seed, base, on_episode=lambda k, r: print(episode_line(k, episodes, r), flush=True),
-            **kw,
+            policy, t, sim.episodes, sim.seed, base,
+            on_episode=lambda k, r: print(episode_line(k, sim.episodes, r), flush=True), **kw,
         )
-        lat = stats.get("latency", {})
-        if lat:
-            print(f"runtime ({t}): latency {json.dumps(lat)}; safety stops {json.dumps(stats.get('safety_stops'))}")
-        rows.append(summarise(recs, label, t, seed))
+        if stats.get("latency"):
+            print(f"runtime ({t}): latency {json.dumps(stats['latency'])}; "
+                  f"safety stops {json.dumps(stats.get('safety_stops'))}", flush=True)
+        rows.append(summarise(recs, label, t, sim.seed))
         extra_cols[t] = {"min_ped_distance": min_ped_distance(recs)}
     if len(rows) > 1:
-        rows.append(_average(rows, label, seed))
+        rows.append(_average(rows, label, sim.seed))
     print(format_table(rows, extra_cols))
-    out = getattr(args, "json", None)
-    if out:
-        Path(out).write_text(json.dumps([r for r in rows if r["env_type"] != "average"], indent=2) + "\n")
+    if sim.json:
+        sim.json.write_text(json.dumps([r for r in rows if r["env_type"] != "average"], indent=2) + "\n")
+        print(f"wrote {sim.json}")
     return 0
-

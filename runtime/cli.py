@@ -1,0 +1,149 @@
+"""``hdlrm-runtime``: run an exported HDLRM policy on a robot over Zenoh (sensors) and CAN (ODrives).
+
+Exit codes: 0 after a clean stop (SIGINT/SIGTERM), 2 for a bad model/config/argument (reported in one line
+on stderr before any CAN frame is sent), 1 for a runtime failure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+from importlib.metadata import entry_points
+from typing import Any
+
+from .config import ConfigError, RuntimeConfig, load_config
+from .policy import OnnxPolicy, PolicyLoadError
+
+SIM_GROUP = "hdlrm.sim_backends"
+SIM_NAME = "pybullet"
+EXIT_USAGE = 2
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="hdlrm-runtime",
+        description="Run an HDLRM policy: LaserScan/Odometry/goal over Zenoh in, ODrive CAN commands out.",
+        epilog="All options and defaults: deploy/runtime.toml. --sim passes --env-type/--episodes/--seed/--json "
+        "to the pybullet backend (pip install 'hdlrm[sim]').",
+    )
+    a = p.add_argument
+    a("--model", required=True, metavar="ONNX", help="exported policy (policy.onnx)")
+    a("--config", metavar="TOML", help="runtime config (default: built-in defaults = deploy/runtime.toml)")
+    a("--connect", action="append", metavar="EP", help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447")
+    a("--listen", action="append", metavar="EP", help="Zenoh endpoint to listen on (repeatable)")
+    a("--namespace", metavar="NS", help="topic namespace prefix")
+    a("--key-style", choices=("bridge", "rmw_zenoh"), help="Zenoh key style")
+    a("--domain-id", type=int, metavar="N", help="ROS_DOMAIN_ID (rmw_zenoh)")
+    a("--can-interface", metavar="I", help="python-can interface: socketcan, virtual, zenoh, ...")
+    a("--can-channel", metavar="C", help="CAN channel, e.g. can0")
+    a("--can-log", metavar="FILE", help="record all CAN traffic (both directions) in candump log format")
+    a("--budget-ms", type=float, metavar="MS", help="scan-to-CAN latency budget (default 10)")
+    a("--odom-source", choices=("zenoh", "wheels"), help="odometry from Zenoh or from the wheel encoders")
+    a("--sim", action="store_true", help="drive the bundled pybullet robot in this process instead")
+    a("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    return p
+
+
+def apply_overrides(cfg: RuntimeConfig, args: argparse.Namespace) -> RuntimeConfig:
+    z, c = cfg.zenoh, cfg.can
+    if args.connect:
+        z.connect = list(args.connect)
+    if args.listen:
+        z.listen = list(args.listen)
+    if args.namespace is not None:
+        z.namespace = args.namespace
+    if args.key_style:
+        z.key_style = args.key_style
+    if args.domain_id is not None:
+        z.domain_id = args.domain_id
+    if args.can_interface:
+        c.interface = args.can_interface
+    if args.can_channel:
+        c.channel = args.can_channel
+    if args.can_log:
+        c.log_file = args.can_log
+    if args.budget_ms is not None:
+        cfg.control.budget_ms = args.budget_ms
+    if args.odom_source:
+        cfg.odometry.source = args.odom_source
+    return cfg.validate()
+
+
+def _fail(msg: str) -> int:
+    print(f"hdlrm-runtime: error: {msg}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+def load_sim_backend() -> Any:
+    """The ``run_from_runtime_cli`` of the pybullet backend, found by entry point (never imported directly,
+    so the runtime has no dependency on hdlrm.sim_bridge or pybullet). Raises RuntimeError if missing."""
+    eps = entry_points(group=SIM_GROUP, name=SIM_NAME)
+    ep = next(iter(eps), None)
+    hint = "install the simulator extra: pip install 'hdlrm[sim]'"
+    if ep is None:
+        raise RuntimeError(f"no '{SIM_NAME}' simulator backend registered ({SIM_GROUP}); {hint}")
+    try:
+        return ep.load()
+    except ImportError as e:
+        raise RuntimeError(f"simulator backend '{SIM_NAME}' cannot be imported ({e}); {hint}") from None
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args, rest = parser.parse_known_args(argv)
+    if rest and not args.sim:
+        parser.print_usage(sys.stderr)
+        return _fail(f"unrecognized arguments: {' '.join(rest)}")
+    logging.basicConfig(
+        level=(logging.WARNING, logging.INFO, logging.DEBUG)[min(args.verbose, 2)],
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    # Everything that can be wrong with the inputs is checked here, before any CAN frame exists.
+    try:
+        cfg = apply_overrides(load_config(args.config), args)
+    except ConfigError as e:
+        return _fail(str(e))
+    try:
+        policy = OnnxPolicy(args.model)
+    except PolicyLoadError as e:
+        return _fail(str(e))
+    if args.sim:
+        try:
+            run_sim = load_sim_backend()
+        except RuntimeError as e:
+            return _fail(str(e))
+        args.runtime_config, args.policy = cfg, policy
+        return int(run_sim(args, list(rest)) or 0)
+    return run_robot(policy, cfg)
+
+
+def run_robot(policy: OnnxPolicy, cfg: RuntimeConfig) -> int:
+    from .control_loop import ZenohRuntime  # zenoh is imported only when we really run
+
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        logging.getLogger("hdlrm.runtime").warning("%s: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        rt = ZenohRuntime(policy, cfg)
+    except Exception as e:  # noqa: BLE001 - e.g. a zenoh config file that does not parse
+        print(f"hdlrm-runtime: error: {' '.join(str(e).split())}", file=sys.stderr)
+        return 1
+    try:
+        rt.run(stop)
+    except Exception as e:  # noqa: BLE001 - rt.run already stopped the robot in its finally
+        print(f"hdlrm-runtime: error: {' '.join(str(e).split())}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

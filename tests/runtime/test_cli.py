@@ -1,0 +1,148 @@
+"""hdlrm-runtime CLI: bad inputs exit 2 before any CAN frame, SIGTERM stops the robot, import hygiene."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import can
+import pytest
+from helpers.odrive_node import FakeODrives, fresh_channel
+from helpers.onnx_policy import build_graph, default_metadata, finish, write_policy
+
+from hdlrm.runtime import cli
+from hdlrm.runtime import odrive as od
+
+
+def _run_main(capsys, *argv):
+    rc = cli.main(list(argv))
+    return rc, capsys.readouterr().err
+
+
+@pytest.mark.parametrize("kind", ["missing", "garbage", "no_meta", "shape"])
+def test_bad_model_exits_2_before_any_can_frame(tmp_path, capsys, kind):
+    path = tmp_path / "bad.onnx"
+    if kind == "garbage":
+        path.write_bytes(b"\x08\x07garbage" * 50)
+    elif kind == "no_meta":
+        path.write_bytes(finish(build_graph(default_metadata()), None))
+    elif kind == "shape":
+        meta = default_metadata()
+        path.write_bytes(finish(build_graph(meta, scan_shape=(3, 100)), meta))
+    ch = fresh_channel("cli")
+    nodes = FakeODrives(ch)
+    try:
+        log = tmp_path / "can.log"
+        rc, err = _run_main(
+            capsys, "--model", str(path), "--can-interface", "virtual", "--can-channel", ch, "--can-log", str(log)
+        )
+        assert rc == 2
+        assert err.startswith("hdlrm-runtime: error: ") and err.count("\n") == 1
+        assert nodes.process(timeout=0.1) == 0 and not log.exists()
+    finally:
+        nodes.close()
+
+
+def test_bad_config_and_arguments_exit_2(tmp_path, capsys):
+    model = write_policy(tmp_path / "p.onnx")
+    (tmp_path / "c.toml").write_text("[control]\nbudget_ms = -1\n")
+    rc, err = _run_main(capsys, "--model", str(model), "--config", str(tmp_path / "c.toml"))
+    assert rc == 2 and "control.budget_ms must be a positive number" in err
+    rc, err = _run_main(capsys, "--model", str(model), "--connect", "localhost")
+    assert rc == 2 and "proto/address" in err
+    rc, err = _run_main(capsys, "--model", str(model), "--episodes", "3")
+    assert rc == 2 and "unrecognized arguments: --episodes 3" in err
+    with pytest.raises(SystemExit) as ei:
+        cli.main(["--help"])
+    assert ei.value.code == 0
+    assert len(capsys.readouterr().out.splitlines()) <= 40  # fits one screen
+
+
+def test_sim_without_backend_gives_clear_error(tmp_path, capsys, monkeypatch):
+    model = write_policy(tmp_path / "p.onnx")
+    monkeypatch.setattr(cli, "entry_points", lambda **kw: [])
+    rc, err = _run_main(capsys, "--model", str(model), "--sim", "--episodes", "1")
+    assert rc == 2 and "pip install 'hdlrm[sim]'" in err
+
+
+def test_sim_backend_is_loaded_by_entry_point(tmp_path, capsys, monkeypatch):
+    model = write_policy(tmp_path / "p.onnx")
+    seen = {}
+
+    def backend(args, rest):
+        seen["args"], seen["rest"] = args, rest
+        return 0
+
+    class EP:
+        def load(self):
+            return backend
+
+    monkeypatch.setattr(
+        cli, "entry_points", lambda **kw: [EP()] if kw == {"group": cli.SIM_GROUP, "name": "pybullet"} else []
+    )
+    rc, _ = _run_main(capsys, "--model", str(model), "--sim", "--env-type", "semi", "--episodes", "2", "--seed", "5")
+    assert rc == 0 and seen["rest"] == ["--env-type", "semi", "--episodes", "2", "--seed", "5"]
+    assert seen["args"].policy.n_actions == 15 and seen["args"].runtime_config.can.interface == "virtual"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_sigterm_zero_velocity_then_idle_then_exit(tmp_path):
+    model = write_policy(tmp_path / "p.onnx")
+    cfgf = tmp_path / "rt.toml"
+    cfgf.write_text(f'[zenoh]\nconnect = []\nlisten = ["tcp/127.0.0.1:{_free_port()}"]\n')
+    log = tmp_path / "can.log"
+    cmd = [sys.executable, "-m", "hdlrm.runtime.cli", "--model", str(model), "--config", str(cfgf)]
+    cmd += ["--can-interface", "virtual", "--can-channel", "sig", "--can-log", str(log)]
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env={**os.environ, "NOTIFY_SOCKET": ""}
+    )
+    try:
+        end = time.monotonic() + 30
+        while time.monotonic() < end and (not log.exists() or log.stat().st_size < 100):
+            time.sleep(0.05)
+        assert log.exists(), proc.stderr.read().decode() if proc.poll() is not None else "no CAN log"
+        time.sleep(0.2)  # a few watchdog feeds
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert rc == 0, proc.stderr.read().decode()
+    frames = [(f.arbitration_id, bytes(f.data)) for f in can.CanutilsLogReader(str(log))]
+    assert frames[:3] == [
+        (0x00B, bytes.fromhex("0200000001000000")),
+        (0x00D, bytes(8)),
+        (0x007, bytes.fromhex("08000000")),
+    ]
+    idle = bytes.fromhex("01000000")
+    assert frames[-2:] == [(0x007, idle), (0x027, idle)]  # both axes IDLE last ...
+    zero = [f for f in frames[-4:-2]]
+    assert {a for a, _ in zero} == {0x00D, 0x02D} and all(
+        od.decode_set_input_vel(can.Message(arbitration_id=a, data=d, is_extended_id=False)).vel_rev_s == 0.0
+        for a, d in zero
+    )  # ... after zero
+
+
+def test_runtime_imports_no_torch_pybullet_sim_or_training():
+    code = (
+        "import sys\n"
+        "import hdlrm.runtime.cli, hdlrm.runtime.control_loop, hdlrm.runtime.can_motor, hdlrm.runtime.policy\n"
+        "import hdlrm.runtime.config, hdlrm.runtime.safety, hdlrm.runtime.status, hdlrm.runtime.sdnotify\n"
+        "import hdlrm.runtime.odrive\n"
+        "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'pybullet', 'gymnasium', 'onnx')\n"
+        "       or m.startswith(('hdlrm.sim_bridge', 'hdlrm.training'))]\n"
+        "print(','.join(sorted(bad)))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == ""

@@ -1,0 +1,137 @@
+"""End to end: ZenohRuntime with real Zenoh sessions on tcp/127.0.0.1 (multicast off), a real virtual CAN bus
+with the test playing the ODrives, a real ONNX policy; both key styles; malformed messages."""
+
+from __future__ import annotations
+
+import math
+import socket
+import threading
+import time
+
+import pytest
+from helpers.loop_rig import goal_msg, odom_msg, scan_msg
+from helpers.odrive_node import FakeODrives, fresh_channel
+from helpers.onnx_policy import action_index, default_metadata, write_policy
+
+from hdlrm.runtime import messages as m
+from hdlrm.runtime import odrive as od
+from hdlrm.runtime.config import RuntimeConfig
+from hdlrm.runtime.control_loop import ZenohRuntime
+from hdlrm.runtime.policy import OnnxPolicy
+from hdlrm.runtime.transport import ZenohTransport
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until(pred, timeout=5.0, step=0.005):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(step)
+    return pred()
+
+
+class FakeSd:
+    def __init__(self):
+        self.sent = []
+
+    def ready(self, status=""):
+        self.sent.append("READY=1")
+
+    def watchdog(self):
+        self.sent.append("WATCHDOG=1")
+
+    def stopping(self):
+        self.sent.append("STOPPING=1")
+
+    def watchdog_period_s(self):
+        return 0.05
+
+
+@pytest.mark.parametrize("key_style", ["bridge", "rmw_zenoh"])
+def test_zenoh_runtime_end_to_end(tmp_path, key_style):
+    meta = default_metadata()
+    policy = OnnxPolicy(write_policy(tmp_path / "p.onnx", meta, prefer=action_index(meta, 0.4, 0.0)))
+    port = free_port()
+    cfg = RuntimeConfig()
+    cfg.zenoh.listen, cfg.zenoh.connect = [f"tcp/127.0.0.1:{port}"], []
+    cfg.zenoh.key_style, cfg.zenoh.namespace, cfg.zenoh.domain_id = key_style, "robot1", 7
+    cfg.can.channel = fresh_channel("e2e")
+    cfg.control.status_period_s = 0.1
+    nodes = FakeODrives(cfg.can.channel)
+    sd = FakeSd()
+    rt = ZenohRuntime(policy, cfg, sd=sd)
+    stop = threading.Event()
+    th = threading.Thread(target=rt.run, args=(stop,))
+    th.start()
+    peer = ZenohTransport([f"tcp/127.0.0.1:{port}"], key_style=key_style, namespace="robot1", domain_id=7)
+    got_cmd: list = []
+    got_status: list = []
+    try:
+        peer.open()
+        peer.subscribe_latest("cmd_vel", m.TwistStamped, got_cmd.append)
+        peer.subscribe_latest("hdlrm/status", m.String, lambda r: got_status.append(m.parse_status(r.msg)))
+        scan_pub = peer.publisher("scan", m.LaserScan)
+        odom_pub = peer.publisher("odom", m.Odometry)
+        goal_pub = peer.publisher("goal_pose", m.PoseStamped)
+        estop_pub = peer.publisher("estop", m.Bool)
+        assert wait_until(lambda: "READY=1" in sd.sent)
+
+        def drive(n=10):
+            for _ in range(n):
+                odom_pub.put(odom_msg())
+                scan_pub.put(scan_msg())
+                time.sleep(1 / 30)
+                nodes.process()
+
+        expected = 0.4 / (2 * math.pi * 0.08)
+        assert wait_until(lambda: (goal_pub.put(goal_msg(5.0, 0.0)), drive(2), nodes.axes[0].input_vel)[2], 10.0)
+        assert nodes.axes[0].input_vel == pytest.approx(expected, rel=1e-6)
+        assert nodes.axes[1].input_vel == pytest.approx(-expected, rel=1e-6)
+        assert nodes.axes[0].state == od.AxisState.CLOSED_LOOP_CONTROL
+        assert wait_until(lambda: any(r.msg.twist.linear.x == pytest.approx(0.4) for r in got_cmd))
+        if key_style == "rmw_zenoh":
+            assert got_cmd[-1].attachment is not None and got_cmd[-1].key.startswith("7/robot1/cmd_vel/")
+        else:
+            assert got_cmd[-1].key == "robot1/cmd_vel"
+
+        # malformed payloads are counted and dropped; the loop keeps driving
+        scan_pub.put_bytes(b"\x00\x01\x00\x00not a laser scan")
+        odom_pub.put_bytes(b"\x07")
+        drive(5)
+        assert wait_until(lambda: got_status and got_status[-1]["rejected"].get("scan_decode", 0) >= 1)
+        st = got_status[-1]
+        assert st["rejected"].get("odom_decode", 0) >= 1
+        assert st["state"] == "driving" and st["last_action"]["v"] == pytest.approx(0.4)
+        assert st["latency"]["cycles"] > 0 and st["latency"]["p99_ms"] is not None
+        assert st["can"]["nodes"]["left"]["silent"]  # nobody sends heartbeats here: reported, not fatal
+        assert nodes.axes[0].input_vel == pytest.approx(expected, rel=1e-6)
+
+        # estop over Zenoh: Estop frames; released: re-armed
+        estop_pub.put(m.Bool(True))
+        assert wait_until(lambda: (nodes.process(), od.Cmd.ESTOP in nodes.cmds(0))[1])
+        estop_pub.put(m.Bool(False))
+        assert wait_until(lambda: (nodes.process(), od.Cmd.CLEAR_ERRORS in nodes.cmds(0))[1])
+        drive(3)
+        assert wait_until(lambda: (nodes.process(), nodes.axes[0].input_vel)[1])
+
+        # dead sensor: no more scans -> the watchdog thread (not a next scan) commands zero
+        assert wait_until(lambda: (nodes.process(), nodes.axes[0].input_vel == 0.0)[1], 5.0)
+        assert wait_until(lambda: got_status[-1]["stop_reasons"] == ["stale_scan"])
+        assert "WATCHDOG=1" in sd.sent
+    finally:
+        stop.set()
+        th.join(10)
+        peer.close()
+    nodes.process()
+    assert not th.is_alive()
+    for n in (0, 1):  # shutdown: zero velocity, then IDLE
+        assert nodes.cmds(n)[-2:] == [od.Cmd.SET_INPUT_VEL, od.Cmd.SET_AXIS_STATE]
+        assert nodes.axes[n].input_vel == 0.0 and nodes.axes[n].state == od.AxisState.IDLE
+    assert sd.sent[-1] == "STOPPING=1"
+    nodes.close()

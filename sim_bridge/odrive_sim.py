@@ -155,6 +155,16 @@ class SimulatedAxis:
             self.procedure_result = ProcedureResult.SUCCESS
             self.state = AxisState.IDLE
 
+    def direct_command(self, vel_rev_s: float, t: float) -> None:
+        """Bypass the bus (``hdlrm-eval --backend pybullet``): what arming for ramped velocity control and
+        one Set_Input_Vel would do. An axis with a latched error stays disarmed, as on the bus."""
+        if not self.armed:
+            self.control_mode, self.input_mode = ControlMode.VELOCITY_CONTROL, InputMode.VEL_RAMP
+            self._request_state(AxisState.CLOSED_LOOP_CONTROL, t)
+        if math.isfinite(vel_rev_s):
+            self.input_vel = float(vel_rev_s)
+        self.last_feed = t
+
     # --- control ---------------------------------------------------------------------------------------
     def update(self, t: float, dt: float) -> None:
         """Watchdog, ramp and setpoint for the next physics step."""

@@ -594,6 +594,8 @@ class VecNavSim:
             "env_type": self.env_index.copy(), "seed": self.ep_seed.copy(),
         }
         info["done"] = done
+        info["final_pose"] = self.pose.copy()  # where each robot was before an auto-reset moved it
+        info["final_peds"] = self.peds.pos.copy()
         if done.any():
             idx = np.nonzero(done)[0]
             self._new_episodes(idx)

@@ -6,9 +6,10 @@ Behaviours (hdlrm.sim_bridge.worlds.SOCIAL / FLOW / WAYPOINT):
 
 * SOCIAL: goal-directed walker, social force model (Helbing & Molnar 1995, circular specification with
   anisotropy): driving term (v0 e - v) / tau, exponential repulsion from other pedestrians (and from the
-  robot, scaled by ``robot_awareness``), walls and cylinders; a new visible goal when one is reached.
+  robot, ``a_robot``/``b_robot`` scaled by ``robot_awareness``), walls and cylinders; a new visible goal
+  when one is reached (or after ``stuck_time_s`` below 0.1 m/s).
 * FLOW: the same forces, shuttling between two ends of a corridor (a bidirectional flow).
-* WAYPOINT: random-waypoint walker: driving term and obstacle repulsion only; ignores people and robot.
+* WAYPOINT: random-waypoint walker: driving term, obstacle and robot repulsion; ignores other people.
 
 Forces are per unit mass (m/s^2). Integration is semi-implicit Euler at the caller's dt (the fast
 simulator uses 0.05 s substeps). Goals are re-drawn deterministically from (scenario seed, pedestrian,
@@ -39,6 +40,8 @@ class SocialForceParams:
     speed_cap: float = 1.3  # x preferred speed
     stuck_time_s: float = 3.0  # slower than 0.1 m/s for this long -> new goal
     interaction_range: float = 3.0  # m, pedestrian/robot forces are cut off beyond this
+    a_robot: float = 6.0  # m/s^2, repulsion from the robot (x robot_awareness): people give a robot room
+    b_robot: float = 0.4  # m
 
 
 def _hash(*parts: np.ndarray) -> np.ndarray:
@@ -154,12 +157,16 @@ class PedestrianBatch:
         cos_phi = -(heading[:, :, None, :] * n_ij).sum(-1)  # other in front -> cos_phi = 1
         w = prm.anisotropy + (1 - prm.anisotropy) * 0.5 * (1 + cos_phi)
         mag = prm.a_ped * np.exp((rr - dd) / prm.b_ped) * w + prm.k_contact * np.maximum(rr - dd, 0.0)
+        if robot_xy is not None:  # everyone (waypoint walkers too) gives the robot room
+            rgap = rr[:, :, self.p] - dd[:, :, self.p]
+            mag[:, :, self.p] = self.awareness[:, None] * (
+                prm.a_robot * np.exp(rgap / prm.b_robot) * w[:, :, self.p] + prm.k_contact * np.maximum(rgap, 0.0))
         mag = np.where(dd < prm.interaction_range, mag, 0.0)
         mag[:, np.eye(self.p, mag.shape[2], dtype=bool)] = 0.0  # no self-interaction
+        f_peds = (mag[:, :, : self.p, None] * n_ij[:, :, : self.p]).sum(2)
+        acc += np.where(interacts[..., None], f_peds, 0.0)
         if robot_xy is not None:
-            mag[:, :, self.p] *= self.awareness[:, None]
-        f = (mag[..., None] * n_ij).sum(2)
-        acc += np.where(interacts[..., None], f, 0.0)
+            acc += np.where(act[..., None], mag[:, :, self.p, None] * n_ij[:, :, self.p], 0.0)
         # walls and cylinders (everyone)
         acc += self._obstacle_force(pos, walls, cylinders)
         vel_new = vel + acc * dt

@@ -129,11 +129,11 @@ class WorldConfig:
     ped_speed: tuple[float, float] = (0.3, 1.5)
     ped_radius: tuple[float, float] = (0.2, 0.3)
     ped_behaviours: dict[str, float] = field(default_factory=lambda: {"social": 1.0})
-    ped_robot_awareness: float = 0.5  # 0: pedestrians ignore the robot, 1: treat it as a pedestrian
+    ped_robot_awareness: float = 1.0  # 0: pedestrians ignore the robot, 1: treat it as a pedestrian
     ped_height: float = 1.75
     # episode
     start_goal_distance: tuple[float, float] = (3.0, 9.0)
-    max_path_ratio: float = 3.0  # reject start/goal pairs whose shortest path > ratio * straight line
+    max_path_ratio: float = 1.5  # reject start/goal pairs whose shortest path > ratio * straight line
     spawn_clearance: float = 0.3  # extra free space around start and goal beyond the robot radius
     ped_spawn_distance: float = 1.5  # pedestrians start at least this far from the robot start
     goal_tolerance: float = 0.3

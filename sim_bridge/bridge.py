@@ -230,6 +230,14 @@ class BridgeSim:
         w.step()
         self._touched |= w.in_contact
 
+    def snapshot(self) -> SensorFrame:
+        """A frame of the current state without advancing the sensor schedule or the episode."""
+        w = self.world
+        depth = rgb = None
+        if self.camera is not None:
+            depth, rgb = w.camera()
+        return SensorFrame(self.t, w.lidar(), w.robot_state(), depth, rgb)
+
     def sense(self) -> SensorFrame:
         """Take the sensor frame now and evaluate the episode."""
         w = self.world

@@ -96,6 +96,7 @@ def bench_fast(policy: OnnxPolicy, cycles: int, rng: np.random.Generator) -> dic
     loop = ControlLoop(policy, cfg, motors, clock=lambda: clock[0], perf_clock=time.perf_counter)
     scans = make_scans(rng, 64)
     lat = np.empty(cycles)
+    cpu = np.empty(cycles)  # thread CPU time of the cycle: separates our compute from preemption by others
     acted = 0
     rss = []
     try:
@@ -111,7 +112,9 @@ def bench_fast(policy: OnnxPolicy, cycles: int, rng: np.random.Generator) -> dic
         for i in tqdm(range(cycles), desc="fast cycles", mininterval=1.0):
             clock[0] += 1 / 30
             loop.on_odom(odom_msg(x=0.001 * i, v=0.3))
+            c0 = time.thread_time()
             res = loop.on_scan(scans[i % len(scans)])
+            cpu[i] = time.thread_time() - c0
             lat[i] = res.latency_s
             acted += res.action >= 0
             while nodes.bus.recv(0) is not None:  # the ODrive side drains the bus (outside the timed region)
@@ -127,6 +130,7 @@ def bench_fast(policy: OnnxPolicy, cycles: int, rng: np.random.Generator) -> dic
     misses = int(np.sum(lat > cfg.control.budget_ms / 1e3))
     return {
         **pct(lat),
+        "cpu_time_per_cycle": pct(cpu),
         "budget_ms": cfg.control.budget_ms,
         "deadline_misses": misses,
         "loop_deadline_misses": st["latency"]["deadline_misses"],
@@ -237,6 +241,7 @@ def main() -> int:
         policy = OnnxPolicy(path)
     out = {
         "machine": f"{platform.processor() or platform.machine()}, {platform.python_version()}",
+        "loadavg_at_start": Path("/proc/loadavg").read_text().split()[:3],
         "model": {"params": params, "describe": policy.describe()},
         "fast": bench_fast(policy, args.cycles, rng),
         "inference": bench_inference(policy, args.inference, rng),

@@ -165,6 +165,8 @@ class RuntimeConfig:
         _choice("odometry.source", self.odometry.source, ("zenoh", "wheels"))
         _choice("can.input_mode", c.input_mode, ("passthrough", "vel_ramp"))
         _choice("safety.estop_mode", s.estop_mode, ("odrive", "zero"))
+        if z.config_file and not Path(z.config_file).is_file():
+            raise ConfigError(f"zenoh.config_file '{z.config_file}' does not exist")
         if z.domain_id < 0 or z.domain_id > 232:
             raise ConfigError(f"zenoh.domain_id {z.domain_id} outside 0..232")
         for name in ("connect", "listen"):

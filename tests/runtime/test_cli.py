@@ -95,13 +95,14 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_sigterm_zero_velocity_then_idle_then_exit(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_signal_zero_velocity_then_idle_then_exit(tmp_path, sig):
     model = write_policy(tmp_path / "p.onnx")
     cfgf = tmp_path / "rt.toml"
     cfgf.write_text(f'[zenoh]\nconnect = []\nlisten = ["tcp/127.0.0.1:{_free_port()}"]\n')
     log = tmp_path / "can.log"
     cmd = [sys.executable, "-m", "hdlrm.runtime.cli", "--model", str(model), "--config", str(cfgf)]
-    cmd += ["--can-interface", "virtual", "--can-channel", "sig", "--can-log", str(log)]
+    cmd += ["--can-interface", "virtual", "--can-channel", f"sig{int(sig)}", "--can-log", str(log)]
     proc = subprocess.Popen(
         cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env={**os.environ, "NOTIFY_SOCKET": ""}
     )
@@ -111,7 +112,7 @@ def test_sigterm_zero_velocity_then_idle_then_exit(tmp_path):
             time.sleep(0.05)
         assert log.exists(), proc.stderr.read().decode() if proc.poll() is not None else "no CAN log"
         time.sleep(0.2)  # a few watchdog feeds
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(sig)
         rc = proc.wait(timeout=20)
     finally:
         if proc.poll() is None:

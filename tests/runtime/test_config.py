@@ -58,6 +58,7 @@ def test_overrides_keep_nested_defaults():
         ({"control": {"status_period_s": 2.0}}, "less than 1 Hz"),
         ({"zenoh": {"connect": ["localhost"]}}, "proto/address"),
         ({"drive": 3}, "[drive] must be a table"),
+        ({"zenoh": {"config_file": "/nonexistent/zenoh.json5"}}, "does not exist"),
     ],
 )
 def test_bad_values(data, needle):

@@ -65,6 +65,12 @@ class HDLRMConfig:
     #: True: alpha = 1 + 0.3 rho, beta = 1 + 0.2 sigma_v^2, lambda = 0.5 (1 + rho) (eq. 6);
     #: False: the fixed-weight ablation alpha = beta = 1, lambda = 0.5.
     adaptive_reward: bool = True
+    #: Reward component scales passed to the simulator (hdlrm.sim_bridge.reward.RewardConfig; same defaults).
+    reward_progress_scale: float = 2.5
+    reward_success_bonus: float = 10.0
+    reward_collision_penalty: float = 10.0
+    reward_near_miss_penalty: float = 0.2
+    reward_time_cost: float = 0.01
 
     # --- schedule -----------------------------------------------------------------------------------
     #: Total environment steps (transitions over all envs).

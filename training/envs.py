@@ -46,7 +46,14 @@ def make_fastsim(cfg: HDLRMConfig, n_envs: int, env_types: Sequence[str], seed: 
         state_spec=cfg.state_spec(),
         image=cfg.image_spec(),
         control_period_s=cfg.control_period_s,
-        reward=RewardConfig(adaptive=cfg.adaptive_reward),
+        reward=RewardConfig(
+            adaptive=cfg.adaptive_reward,
+            progress_scale=cfg.reward_progress_scale,
+            success_bonus=cfg.reward_success_bonus,
+            collision_penalty=cfg.reward_collision_penalty,
+            near_miss_penalty=cfg.reward_near_miss_penalty,
+            time_cost=cfg.reward_time_cost,
+        ),
     )
 
 

@@ -1,0 +1,74 @@
+"""Render ``hdlrm-eval --json`` files as markdown tables in the layout of the paper's Table 2.
+
+    python -m hdlrm.training.report "HDLRM (LiDAR)=runs/x/eval.json" "DWA=dwa.json" [--types structured,semi,dynamic]
+
+One block of rows per method: each env type, then the average over the listed types (the paper's
+"Average" row), with SR %, path efficiency, CR % (frames with contact or clearance < 0.1 m), energy J,
+plus episode collision %, timeout % and SPL.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+NAMES = {"structured": "Structured indoor", "semi": "Semi-structured", "dynamic": "Dynamic open area",
+         "corridor": "Corridor", "hall": "Hall", "maze": "Maze"}  # fmt: skip
+KEYS = ("success_rate", "path_efficiency", "collision_rate_frames", "energy_j", "collision_rate_episodes",
+        "timeout_rate", "spl")  # fmt: skip
+
+
+def load(path: str | Path) -> dict[str, dict[str, Any]]:
+    rows = json.loads(Path(path).read_text())
+    return {r["env_type"]: r for r in rows}
+
+
+def average(rows: dict[str, dict[str, Any]], types: list[str]) -> dict[str, float | None]:
+    out: dict[str, float | None] = {}
+    for k in KEYS:
+        vals = [rows[t][k] for t in types if t in rows and rows[t][k] is not None]
+        out[k] = float(np.mean(vals)) if vals else None
+    return out
+
+
+def _fmt(x: float | None, scale: float, fmt: str) -> str:
+    return "-" if x is None else format(x * scale, fmt)
+
+
+def table(methods: list[tuple[str, dict[str, dict[str, Any]]]], types: list[str]) -> str:
+    head = "| Method | Environment | SR (%) | PE | CR frames (%) | EC (J) | Collisions (% ep.) | Timeouts (%) | SPL |"
+    lines = [head, "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for label, rows in methods:
+        blocks = [(NAMES.get(t, t), rows[t]) for t in types if t in rows] + [("**Average**", average(rows, types))]
+        for env, r in blocks:
+            n = f" (n={r['episodes']})" if "episodes" in r else ""
+            lines.append(f"| {label} | {env}{n} | {_fmt(r['success_rate'], 100, '.1f')} | "
+                         f"{_fmt(r['path_efficiency'], 1, '.2f')} | {_fmt(r['collision_rate_frames'], 100, '.1f')} | "
+                         f"{_fmt(r['energy_j'], 1, '.1f')} | {_fmt(r['collision_rate_episodes'], 100, '.1f')} | "
+                         f"{_fmt(r['timeout_rate'], 100, '.1f')} | {_fmt(r['spl'], 1, '.2f')} |")  # fmt: skip
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description="Table-2 markdown from hdlrm-eval JSON files.")
+    ap.add_argument("methods", nargs="+", metavar="LABEL=FILE.json")
+    ap.add_argument("--types", default="structured,semi,dynamic", help="env types (comma list) averaged")
+    args = ap.parse_args(argv)
+    methods = []
+    for m in args.methods:
+        if "=" not in m:
+            print(f"report: '{m}' must look like LABEL=FILE.json", file=sys.stderr)
+            return 2
+        label, path = m.rsplit("=", 1)
+        methods.append((label, load(path)))
+    print(table(methods, args.types.split(",")))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -3,9 +3,8 @@
 Same geometry as the fast simulator: every wall segment becomes a thin vertical prism, every box a solid
 prism and every cylinder a 64-gon prism, all ``obstacle_height`` tall and merged into static triangle meshes
 (Bullet ray-casts a BVH triangle mesh exactly and fast; a prism's faces are within ``WALL_HALF_THICKNESS``
-resp. 0.5 mm of the fast simulator's segments and circles). Pedestrians are capsules whose straight part
-spans the ground to their height, so the scan plane and the robot's body only ever meet their circular
-cross-section; they are moved kinematically by the shared :class:`~hdlrm.sim_bridge.pedestrians.
+resp. 0.5 mm of the fast simulator's segments and circles). Pedestrians are 24-gon prism meshes of their radius
+and height (mass 0), moved kinematically by the shared :class:`~hdlrm.sim_bridge.pedestrians.
 PedestrianModel`. The robot is the URDF of :mod:`hdlrm.sim_bridge.bullet_robot` with real contact.
 
 Sensors: a 2D LiDAR by ``rayTestBatch`` from the robot centre at ``lidar_height`` (after
@@ -20,6 +19,7 @@ pybullet is imported here and in the other ``bullet_*`` modules only.
 from __future__ import annotations
 
 import math
+import operator
 import os
 import tempfile
 from dataclasses import dataclass
@@ -37,6 +37,8 @@ from .worlds import RobotSpec, Scenario, box_segments
 #: Half thickness of a wall prism (m): the LiDAR sees a wall this much before its segment.
 WALL_HALF_THICKNESS = 0.002
 CYLINDER_SIDES = 64
+#: Pedestrians are 24-gon prisms: radial error <= 0.43 % of the radius (1 mm at 0.25 m).
+PED_SIDES = 24
 #: Vertices per static mesh body (pybullet's createCollisionShape limits the size of one mesh).
 MESH_CHUNK_VERTICES = 4000
 
@@ -89,12 +91,17 @@ def _box_poly(box: np.ndarray) -> np.ndarray:
     return np.c_[cx + c * local[:, 0] - s * local[:, 1], cy + s * local[:, 0] + c * local[:, 1]]
 
 
+def _circle_poly(x: float, y: float, r: float, sides: int) -> np.ndarray:
+    """A regular polygon straddling the circle: vertices at r / sqrt(cos(pi/n)), edge midpoints at
+    r sqrt(cos(pi/n)), so the radial error is at most about r (1 - cos(pi/n)) / 2 either way."""
+    a = np.arange(sides) * (2 * math.pi / sides)
+    rr = r / math.cos(math.pi / sides) ** 0.5
+    return np.c_[x + rr * np.cos(a), y + rr * np.sin(a)]
+
+
 def _cylinder_poly(cyl: np.ndarray) -> np.ndarray:
     x, y, r = cyl
-    a = np.arange(CYLINDER_SIDES) * (2 * math.pi / CYLINDER_SIDES)
-    # vertices a little outside the circle: the polygon's edges then straddle it (max error r * 1.2e-3 / 2)
-    rr = r / math.cos(math.pi / CYLINDER_SIDES) ** 0.5
-    return np.c_[x + rr * np.cos(a), y + rr * np.sin(a)]
+    return _circle_poly(float(x), float(y), float(r), CYLINDER_SIDES)
 
 
 def split_walls(sc: Scenario) -> np.ndarray:
@@ -116,6 +123,8 @@ def static_prisms(sc: Scenario) -> list[np.ndarray]:
     polys += [_cylinder_poly(c) for c in sc.cylinders]
     return polys
 
+
+_hit_fraction = operator.itemgetter(2)
 
 # --- the world -------------------------------------------------------------------------------------------
 
@@ -162,7 +171,7 @@ class BulletWorld:
         self,
         scenario: Scenario,
         physics_hz: float = 240.0,
-        ped_hz: float = 20.0,
+        ped_hz: float = 10.0,
         ped_place_hz: float = 60.0,
         camera: ImageSpec | None = None,
         lidar_noise: bool = True,
@@ -171,8 +180,9 @@ class BulletWorld:
         if physics_hz <= 0 or ped_hz <= 0 or ped_place_hz < ped_hz:
             raise ValueError("need physics_hz, ped_hz > 0 and ped_place_hz >= ped_hz")
         self.dt = 1.0 / physics_hz
-        # The behaviour model steps at ped_hz (20 Hz = the fast simulator's 0.05 s substep); in between the
-        # bodies are moved along their velocity at ped_place_hz, so the robot never meets a 7 cm jump.
+        # The behaviour model steps at ped_hz (10 Hz: the fast simulator steps its crowd once per 0.1 s control
+        # period, so both integrate alike); in between the bodies move on along their velocity at
+        # ped_place_hz, so the robot and the LiDAR never meet a 15 cm jump.
         self._ped_every = max(1, round(physics_hz / ped_hz))
         self._place_every = max(1, round(physics_hz / ped_place_hz))
         self.camera_spec = camera
@@ -248,19 +258,23 @@ class BulletWorld:
         cid = self.cid
         peds = sc.peds
         bodies = []
-        self._ped_z = peds.height / 2
+        self._ped_z = 0.0
         for k in range(peds.count):
             r = float(peds.radius[k])
-            # capsule: straight part = full height, caps beyond ground and head (never hit by scan/robot)
-            col = pb.createCollisionShape(pb.GEOM_CAPSULE, radius=r, height=peds.height, physicsClientId=cid)
+            # a PED_SIDES-gon prism mesh (ray tests on meshes are exact and cheaper than on a capsule);
+            # static bodies teleported by the behaviour model
+            v, t = _prism(_circle_poly(0.0, 0.0, r, PED_SIDES), peds.height)
+            col = pb.createCollisionShape(
+                pb.GEOM_MESH, vertices=v.tolist(), indices=t.ravel().tolist(), physicsClientId=cid
+            )
             vis = -1
             if self.camera_spec is not None:
                 vis = pb.createVisualShape(
-                    pb.GEOM_CYLINDER, radius=r, length=peds.height, rgbaColor=[0.2, 0.4, 0.9, 1],
+                    pb.GEOM_MESH, vertices=v.tolist(), indices=t.ravel().tolist(), rgbaColor=[0.2, 0.4, 0.9, 1],
                     physicsClientId=cid,
                 )
             x, y = peds.positions[k]
-            bodies.append(pb.createMultiBody(0, col, vis, [x, y, self._ped_z], physicsClientId=cid))
+            bodies.append(pb.createMultiBody(0, col, vis, [x, y, 0.0], physicsClientId=cid))
         return bodies
 
     def _build_robot(self, sc: Scenario) -> None:
@@ -409,9 +423,8 @@ class BulletWorld:
         self._ray_to[:, 1] = st.y + spec.range_max * np.sin(a)
         self._ray_to[:, 2] = z
         hits = pb.rayTestBatch(self._ray_from, self._ray_to, physicsClientId=self.cid)
-        frac = np.fromiter((h[2] for h in hits), dtype=np.float64, count=len(hits))
-        hit = np.fromiter((h[0] >= 0 for h in hits), dtype=bool, count=len(hits))
-        r = np.where(hit, frac * spec.range_max, np.inf)
+        frac = np.fromiter(map(_hit_fraction, hits), dtype=np.float64, count=len(hits))
+        r = np.where(frac < 1.0, frac * spec.range_max, np.inf)  # fraction 1 = no hit
         if self.lidar_noise if noise is None else noise:
             if spec.noise_std > 0:
                 r = r + self.rng.normal(0.0, spec.noise_std, r.shape)

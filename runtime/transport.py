@@ -100,21 +100,78 @@ class TransportStats:
             }
 
 
+class SubscriptionClosed(RuntimeError):
+    """recv() on a subscription (or transport) that has been closed."""
+
+
+class _LatestSlot(Generic[M]):
+    """One-element mailbox: put() replaces, take() empties; take(timeout) waits for a put."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._item: Received[M] | None = None
+        self._closed = False
+        self.superseded = 0  # items replaced before anyone took them
+
+    def put(self, item: Received[M]) -> None:
+        with self._cond:
+            if self._item is not None:
+                self.superseded += 1
+            self._item = item
+            self._cond.notify_all()
+
+    def take(self, timeout: float | None) -> Received[M] | None:
+        with self._cond:
+            if self._item is None and not self._closed and (timeout is None or timeout > 0):
+                self._cond.wait_for(lambda: self._item is not None or self._closed, timeout)
+            item, self._item = self._item, None
+            if item is None and self._closed:
+                raise SubscriptionClosed("subscription is closed")
+            return item
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+
 class Subscription(Generic[M]):
-    """A typed subscription. In ring mode (no handler) call :meth:`try_take` / :meth:`recv`; in callback
-    mode decoded messages go to the handler on a zenoh thread."""
+    """A typed subscription, in one of three modes.
+
+    * ``ring`` (no handler, default): a ``zenoh.handlers.RingChannel(1)`` holds the newest *raw* sample;
+      :meth:`try_take` / :meth:`recv` decode it. ``arrival_ns`` is when it was taken, and a malformed
+      sample overwritten by a newer one before it is taken is never seen (so never counted).
+    * ``slot`` (no handler, ``latest="slot"``): each sample is decoded on arrival in a zenoh callback
+      thread (every malformed one is counted, ``arrival_ns`` is the true arrival time) and only the newest
+      good one is kept; :meth:`try_take` / :meth:`recv` (with timeout) hand it out. Use this for the
+      sample that triggers a control cycle and whose arrival starts the latency clock.
+    * callback (handler given): each decoded sample is passed to the handler on a zenoh thread.
+    """
 
     def __init__(self, transport: ZenohTransport, topic: str, msg_cls: type[M], key: str,
-                 handler: Callable[[Received[M]], Any] | None):
+                 handler: Callable[[Received[M]], Any] | None, latest: str = "ring"):
+        if latest not in ("ring", "slot"):
+            raise ValueError(f"latest must be 'ring' or 'slot', got {latest!r}")
         self.topic, self.msg_cls, self.key = topic, msg_cls, key
         self._t = transport
         self._handler = handler
+        self._slot: _LatestSlot[M] | None = None
         sess = transport.session
-        if handler is None:
+        if handler is None and latest == "ring":
+            self.mode = "ring"
             self._sub = sess.declare_subscriber(key, zenoh.handlers.RingChannel(1))
         else:
+            self.mode = "callback" if handler is not None else "slot"
+            if handler is None:
+                self._slot = _LatestSlot()
+                self._handler = self._slot.put
             self._sub = sess.declare_subscriber(key, self._on_sample)
         self._token = transport._announce("MS", topic, msg_cls)
+
+    @property
+    def superseded(self) -> int:
+        """slot mode: good samples replaced by a newer one before being taken (skipped cycles)."""
+        return 0 if self._slot is None else self._slot.superseded
 
     def _decode(self, sample: zenoh.Sample, arrival_ns: int) -> Received[M] | None:
         t = self._t
@@ -144,19 +201,38 @@ class Subscription(Generic[M]):
                 self._t.handler_errors.append(f"{self.topic}: {type(e).__name__}: {e}")
 
     def try_take(self) -> Received[M] | None:
-        """Ring mode: the newest sample not yet taken (decoded), or None. Arrival time = now."""
+        """The newest sample not yet taken (decoded), or None. Not for callback mode."""
+        if self._slot is not None:
+            return self._slot.take(0)
+        if self.mode != "ring":
+            raise RuntimeError("try_take() is for subscriptions without a handler")
         s = self._sub.try_recv()
         return None if s is None else self._decode(s, time.monotonic_ns())
 
-    def recv(self) -> Received[M] | None:
-        """Ring mode: block for the next sample; None if it does not decode (counted)."""
-        s = self._sub.recv()
+    def recv(self, timeout: float | None = None) -> Received[M] | None:
+        """Wait for the next sample. None: it did not decode (ring; counted) or ``timeout`` s passed.
+        Raises :class:`SubscriptionClosed` (slot) or a zenoh error (ring) once closed."""
+        if self._slot is not None:
+            return self._slot.take(timeout)
+        if self.mode != "ring":
+            raise RuntimeError("recv() is for subscriptions without a handler")
+        if timeout is None:
+            s = self._sub.recv()
+        else:  # RingChannel has no timed recv: poll
+            end = time.monotonic() + timeout
+            while (s := self._sub.try_recv()) is None:
+                if time.monotonic() >= end:
+                    return None
+                time.sleep(0.0005)
         return self._decode(s, time.monotonic_ns())
 
     def undeclare(self) -> None:
         if self._token is not None:
             self._token.undeclare()
+            self._token = None
         self._sub.undeclare()
+        if self._slot is not None:
+            self._slot.close()
 
 
 class TypedPublisher(Generic[M]):
@@ -288,12 +364,19 @@ class ZenohTransport:
 
     # --- entities --------------------------------------------------------------------------------
     def subscribe_latest(
-        self, topic: str, msg_cls: type[M], handler: Callable[[Received[M]], Any] | None = None
+        self,
+        topic: str,
+        msg_cls: type[M],
+        handler: Callable[[Received[M]], Any] | None = None,
+        *,
+        latest: str = "ring",
     ) -> Subscription[M]:
-        """Subscribe to ``topic``. No handler: a RingChannel(1) keeps only the newest sample (sensors);
-        take it with ``try_take()``. With a handler: each decoded sample is passed to it (zenoh thread)
-        with its arrival time; undecodable samples are counted, not passed."""
-        sub = Subscription(self, topic, msg_cls, self.sub_key(topic, msg_cls), handler)
+        """Subscribe to ``topic``. No handler: only the newest sample is kept (sensors), in a
+        RingChannel(1) (``latest="ring"``) or decoded on arrival into a one-slot mailbox
+        (``latest="slot"``); take it with ``try_take()`` / ``recv(timeout)``. With a handler: each decoded
+        sample is passed to it (zenoh thread) with its arrival time. Undecodable samples are counted in
+        ``stats.decode_failures``, never passed on. See :class:`Subscription`."""
+        sub = Subscription(self, topic, msg_cls, self.sub_key(topic, msg_cls), handler, latest)
         self._entities.append(sub)
         return sub
 

@@ -34,6 +34,16 @@ def wait_for(cond: Callable[[], bool], timeout: float = 5.0) -> bool:
     return cond()
 
 
+def settle(value: Callable[[], int], quiet_s: float = 0.3, timeout: float = 5.0) -> None:
+    """Wait until value() has not changed for quiet_s (lets samples still in flight arrive)."""
+    end = time.monotonic() + timeout
+    last, since = value(), time.monotonic()
+    while time.monotonic() < end and time.monotonic() - since < quiet_s:
+        time.sleep(0.02)
+        if (v := value()) != last:
+            last, since = v, time.monotonic()
+
+
 def scan(i: int) -> m.LaserScan:
     return m.LaserScan(m.Header(m.Time(i, 0), "laser"), -1.0, 1.0, 0.5, 0.0, 0.0, 0.25, 10.0,
                        np.full(5, float(i), np.float32))
@@ -92,7 +102,8 @@ def test_callback_pub_sub_counts_garbage(pair: tuple[ZenohTransport, ZenohTransp
     pub.put_bytes(b"")
     before = time.monotonic_ns()
     pub.put(scan(7))
-    assert wait_for(lambda: a.stats.decode_failures.get("scan", 0) == 2 and len(got) > n0)
+    assert wait_for(lambda: a.stats.decode_failures.get("scan", 0) == 2 and got[-1].msg.header.stamp.sec == 7)
+    assert len(got) > n0
     last = got[-1]
     assert last.msg == scan(7)
     assert last.arrival_ns >= before
@@ -278,3 +289,67 @@ def test_two_peers_behind_a_router(style: str) -> None:
             assert got[-1].msg == scan(1)
     finally:
         router.close()
+
+
+def test_slot_mode_counts_every_malformed_sample_and_keeps_latest(pair: tuple[ZenohTransport, ZenohTransport]) -> None:
+    a, b = pair
+    slot = a.subscribe_latest("scan", m.LaserScan, latest="slot")
+    assert slot.mode == "slot"
+    pub = b.publisher("scan", m.LaserScan)
+    assert wait_for(lambda: (pub.put(scan(0)), slot.try_take() is not None)[1])
+    settle(lambda: a.stats.received.get("scan", 0))  # let in-flight probes land
+    while slot.try_take() is not None:
+        pass
+    base, r0 = slot.superseded, a.stats.received["scan"]
+    # garbage immediately followed by good samples: with a RingChannel the garbage could be overwritten
+    # unseen; decoding on arrival counts it
+    before = time.monotonic_ns()
+    pub.put_bytes(b"\x00\x01\x00\x00junk")
+    for i in range(1, 6):
+        pub.put(scan(i))
+    assert wait_for(lambda: a.stats.received["scan"] == r0 + 5)
+    assert a.stats.decode_failures.get("scan", 0) == 1
+    assert slot.superseded >= base + 4  # the five good ones arrived untaken: four were replaced
+    r = slot.recv(timeout=5.0)
+    assert r is not None and r.msg == scan(5) and r.arrival_ns >= before
+    assert slot.try_take() is None
+    assert slot.recv(timeout=0.05) is None  # nothing new: times out with None
+
+
+def test_slot_recv_blocks_until_a_sample_and_raises_when_closed() -> None:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with ZenohTransport(listen=[ep]) as a, ZenohTransport(connect=[ep]) as b:
+        slot = a.subscribe_latest("estop", m.Bool, latest="slot")
+        ring = a.subscribe_latest("estop", m.Bool)
+        pub = b.publisher("estop", m.Bool)
+        assert wait_for(lambda: (pub.put(m.Bool(False)), slot.try_take() is not None)[1])
+        settle(lambda: a.stats.received.get("estop", 0))
+        while slot.try_take() is not None or ring.try_take() is not None:
+            pass
+        stop = threading.Event()
+
+        def keep_publishing() -> None:
+            while not stop.is_set():
+                pub.put(m.Bool(True))
+                time.sleep(0.01)
+
+        th = threading.Thread(target=keep_publishing)
+        th.start()
+        try:
+            r = slot.recv()  # no timeout: returns once a sample is there
+            assert r is not None and r.msg.data is True
+            rr = ring.recv(timeout=5.0)
+            assert rr is not None and isinstance(rr.msg, m.Bool)
+        finally:
+            stop.set()
+            th.join()
+        slot.undeclare()
+        from hdlrm.runtime.transport import SubscriptionClosed
+
+        with pytest.raises(SubscriptionClosed):
+            slot.recv(timeout=1.0)
+        cb = a.subscribe_latest("estop", m.Bool, lambda r: None)
+        with pytest.raises(RuntimeError, match="handler"):
+            cb.try_take()
+        with pytest.raises(ValueError, match="latest"):
+            a.subscribe_latest("estop", m.Bool, latest="fifo")

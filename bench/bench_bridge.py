@@ -143,8 +143,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.compare:
         rows = bench_compare(args.compare, args.backend, args.env_types.split(","), args.episodes, args.seed)
         out["compare"] = rows
-        print(f"{'env':<11} {'SR fast':>8} {'SR ' + args.backend:>9} {'dSR pt':>7} {'CR fast':>8} "
-              f"{'CR ' + args.backend:>9} {'PE fast':>8} {'PE ' + args.backend:>9} {'EC fast':>8} {'EC ' + args.backend:>9}")
+        b_ = args.backend
+        print(f"{'env':<11} {'SR fast':>8} {'SR ' + b_:>9} {'dSR pt':>7} {'CR fast':>8} {'CR ' + b_:>9} "
+              f"{'PE fast':>8} {'PE ' + b_:>9} {'EC fast':>8} {'EC ' + b_:>9}")
         for r in rows:
             a, b = r["fast"], r[args.backend]
 

@@ -324,7 +324,8 @@ class ControlLoop:
         rmin, rmax = float(scan.range_min), float(scan.range_max)
         if not (math.isfinite(rmin) and math.isfinite(rmax)) or rmax <= 0 or rmin >= rmax:
             raise ValueError(f"scan range limits invalid: [{rmin}, {rmax}]")
-        binner = self._binner(r.size, scan.angle_min, scan.angle_increment)
+        # scan angles -> robot frame (the policy was trained with the LiDAR facing forward)
+        binner = self._binner(r.size, scan.angle_min + self.cfg.safety.lidar_yaw_rad, scan.angle_increment)
         cleaned, _ = clean_ranges(r, max(rmin, 0.0), rmax)
         return normalise_scan(binner(cleaned), self.meta.scan), cleaned
 

@@ -298,3 +298,18 @@ def test_pure_rule_helpers():
     mon.update([], 3.0)
     mon.update(["a", "b"], 4.0)
     assert mon.counts == {"a": 2, "b": 1}
+
+
+def test_lidar_yaw_rotates_model_input_and_guard(tmp_path):
+    cfg = RuntimeConfig()
+    cfg.safety.lidar_yaw_rad = math.pi  # LiDAR mounted backwards: its 0 rad looks behind the robot
+    r = make_rig(tmp_path, cfg)
+    try:
+        r.loop.on_goal(goal_msg(5.0, 0.0))
+        res = r.step(scan=scan_msg(obstacle=(math.pi, 0.3)))  # sensor's "behind" = robot's front
+        assert res.reasons == ["collision_guard"]
+        frame = r.loop.history._frames[-1][1]
+        centre = len(frame) // 2  # model bin at robot bearing 0
+        assert frame[centre] == pytest.approx(0.3 / 10.0, rel=1e-5) and frame[0] == pytest.approx(0.5)
+    finally:
+        r.close()

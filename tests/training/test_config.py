@@ -74,3 +74,21 @@ def test_shipped_configs_exist():
     assert {"hdlrm.toml", "dqn_baseline.toml", "hdlrm_rgbd.toml"} <= names
     base = HDLRMConfig.from_toml(CONFIGS / "dqn_baseline.toml")
     assert base.eta == 0 and base.replay == "uniform" and not base.adaptive_reward
+
+
+def test_base_inheritance(tmp_path):
+    (tmp_path / "a.toml").write_text("lr = 3e-4\nn_step = 3\n")
+    (tmp_path / "b.toml").write_text('base = "a.toml"\nn_step = 5\n')
+    c = HDLRMConfig.from_toml(tmp_path / "b.toml")
+    assert (c.lr, c.n_step) == (3e-4, 5)
+    (tmp_path / "c.toml").write_text('base = "c.toml"\n')
+    with pytest.raises(ConfigError, match="too deep"):
+        HDLRMConfig.from_toml(tmp_path / "c.toml")
+
+
+def test_ablations_change_one_thing_from_shipped():
+    shipped = HDLRMConfig.from_toml(CONFIGS / "hdlrm.toml").to_dict()
+    for p in CONFIGS.glob("ablation_*.toml"):
+        d = HDLRMConfig.from_toml(p).to_dict()
+        changed = {k for k in d if d[k] != shipped[k]} - {"model_name"}
+        assert len(changed) == 1, (p.name, changed)

@@ -30,11 +30,13 @@ def _cfg(**kw) -> HDLRMConfig:
 
 def _batch(cfg: HDLRMConfig, b: int, seed: int = 0, weights=None) -> Batch:
     rng = np.random.default_rng(seed)
+
     def obs():
         return {
             "scan": rng.random((b, cfg.scan_history, cfg.scan_beams), dtype=np.float32),
             "state": rng.standard_normal((b, 5), dtype=np.float32),
         }
+
     w = np.ones(b, np.float32) if weights is None else np.asarray(weights, np.float32)
     return Batch(
         obs(),

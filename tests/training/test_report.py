@@ -1,0 +1,31 @@
+from __future__ import annotations
+
+import json
+
+from hdlrm.training.report import main
+
+
+def test_table2_markdown(tmp_path, capsys):
+    rows = [
+        {
+            "policy": "p",
+            "env_type": t,
+            "seed": 0,
+            "episodes": 10,
+            "success_rate": sr,
+            "collision_rate_episodes": 0.1,
+            "collision_rate_frames": 0.02,
+            "timeout_rate": 0.0,
+            "path_efficiency": 0.8,
+            "spl": 0.7,
+            "energy_j": 30.0,
+            "time_to_goal_s": 12.0,
+        }
+        for t, sr in (("structured", 0.9), ("semi", 0.8), ("dynamic", 0.7))
+    ]
+    f = tmp_path / "e.json"
+    f.write_text(json.dumps(rows))
+    assert main([f"HDLRM={f}"]) == 0
+    out = capsys.readouterr().out
+    assert "| HDLRM | Structured indoor (n=10) | 90.0 | 0.80 | 2.0 | 30.0 |" in out
+    assert "| HDLRM | **Average** | 80.0 |" in out

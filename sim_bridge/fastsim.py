@@ -5,8 +5,9 @@
   evaluated; a scatter-min keeps the nearest hit per beam. No per-beam or per-obstacle Python loop.
 * Robot: differential drive; the commanded (v, omega) is a target reached under acceleration limits,
   integrated with ``substeps`` midpoint steps per control period (default 2 x 0.05 s). Pedestrians move
-  with :mod:`hdlrm.sim_bridge.pedestrians` once per substep. Collision, clearance and reward are
-  evaluated once per control step (the robot moves <= 8 cm per step, less than its radius).
+  with :mod:`hdlrm.sim_bridge.pedestrians`, one 0.1 s semi-implicit Euler step per control period.
+  Collision, clearance and reward are evaluated once per control step (the robot moves <= 8 cm per
+  step, less than its radius).
 * Observations are built with :mod:`hdlrm.runtime.observation` exactly as the runtime builds them.
 * Optional depth (or RGB-D) camera: 128 columns cast as rays through the same 2.5D world (walls and
   obstacles are vertical prisms of ``obstacle_height``, pedestrians of ``peds.height``), rows from a
@@ -50,16 +51,6 @@ def episode_seed(split: str, seed: int, k: int) -> int:
 # ray casting
 # ------------------------------------------------------------------------------------------------------
 
-_TRIG: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-
-
-def _beam_trig(n: int) -> tuple[np.ndarray, np.ndarray]:
-    if n not in _TRIG:
-        a = np.arange(n) * (2 * math.pi / n)
-        _TRIG[n] = (np.cos(a).astype(F32), np.sin(a).astype(F32))
-    return _TRIG[n]
-
-
 def _expand(cnt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """For counts c_j: (owner index j, offset 0..c_j-1) of every expanded element."""
     total = int(cnt.sum())
@@ -77,9 +68,10 @@ def sweep_cast(px: np.ndarray, py: np.ndarray, yaw: np.ndarray, segs: np.ndarray
     """
     n_env = len(px)
     inc = 2 * math.pi / n_beams
-    cos_k, sin_k = _beam_trig(n_beams)
     base = np.asarray(yaw, dtype=np.float64) + angle_min
-    cb, sb = np.cos(base).astype(F32), np.sin(base).astype(F32)
+    # world-frame direction of every beam of every env, gathered by flat index below
+    ang = base[:, None] + inc * np.arange(n_beams)[None, :]
+    dir_c, dir_s = np.cos(ang).astype(F32).ravel(), np.sin(ang).astype(F32).ravel()
     out = np.full(n_env * n_beams, np.inf, dtype=F32)
     flats, ranges = [], []
     px64, py64 = np.asarray(px, np.float64)[:, None], np.asarray(py, np.float64)[:, None]
@@ -89,12 +81,11 @@ def sweep_cast(px: np.ndarray, py: np.ndarray, yaw: np.ndarray, segs: np.ndarray
         k0 = np.ceil(f - 1e-9)
         cnt = np.maximum(np.floor(f + width / inc + 1e-9) - k0 + 1, 0).astype(np.int64)
         owner, off = _expand(cnt)
-        k = (k0.astype(np.int64)[owner] + off) % n_beams
-        e = env[owner]
-        c = cos_k[k] * cb[e] - sin_k[k] * sb[e]
-        s = sin_k[k] * cb[e] + cos_k[k] * sb[e]
-        flats.append(e * n_beams + k)
-        ranges.append(k_extra(owner, c, s))
+        k = np.mod(k0.astype(np.int64), n_beams)[owner] + off
+        k -= n_beams * (k >= n_beams)  # k0 < n and cnt <= n + 1: one wrap at most
+        flat = env[owner] * n_beams + k
+        flats.append(flat)
+        ranges.append(k_extra(owner, dir_c[flat], dir_s[flat]))
 
     if segs.shape[1]:
         ax = segs[..., 0] - px64
@@ -551,8 +542,8 @@ class VecNavSim:
             self.pose[:, 2] = np.mod(self.pose[:, 2] + wm * dt + math.pi, 2 * math.pi) - math.pi
             self.path_len += np.abs(vm) * dt
             self.vel[:, 0], self.vel[:, 1] = v1, w1
-            robot_vel = np.stack([v1 * np.cos(self.pose[:, 2]), v1 * np.sin(self.pose[:, 2])], axis=1)
-            self.peds.step(dt, self.walls, self.cyls, self.pose[:, :2], robot_vel, rb.radius)
+        # pedestrians: one social-force step per control period (stable at 0.1 s; see pedestrians.py)
+        self.peds.step(self.control_period_s, self.walls, self.cyls, self.pose[:, :2], None, rb.radius)
         self.t += self.control_period_s
         self.steps += 1
         self.energy += energy

@@ -131,83 +131,103 @@ class PedestrianBatch:
     # --------------------------------------------------------------------------------------------------
     def step(self, dt: float, walls: np.ndarray, cylinders: np.ndarray, robot_xy: np.ndarray | None = None,
              robot_vel: np.ndarray | None = None, robot_radius: float = 0.2) -> None:
-        """Advance every pedestrian by dt. walls (N, M, 4), cylinders (N, K, 3) padded far away."""
+        """Advance every pedestrian by dt. walls (N, M, 4), cylinders (N, K, 3) padded far away.
+
+        x and y are handled as separate arrays: reductions over a trailing axis of length 2 are slow.
+        """
         if self.p == 0:
             return
         prm = self.params
-        pos, vel, act = self.pos, self.vel, self.active
+        p = self.p
+        act = self.active
+        px, py = self.pos[..., 0], self.pos[..., 1]
+        vx, vy = self.vel[..., 0], self.vel[..., 1]
         # driving term
-        d = self.goal - pos
-        dist = np.sqrt((d * d).sum(-1))
-        e = d / np.maximum(dist, 1e-6)[..., None]
-        acc = (self.pref[..., None] * e - vel) / prm.tau
-        # pedestrian-pedestrian (and robot) repulsion with anisotropy
-        interacts = (self.behaviour != WAYPOINT) & act
-        others_pos, others_vel, others_r = pos, vel, self.radius
+        gx, gy = self.goal[..., 0] - px, self.goal[..., 1] - py
+        dist = np.sqrt(gx * gx + gy * gy)
+        k = self.pref / np.maximum(dist, 1e-6)
+        ax = (k * gx - vx) * (1.0 / prm.tau)
+        ay = (k * gy - vy) * (1.0 / prm.tau)
+        # pairwise repulsion; the robot is the extra column p
         if robot_xy is not None:
-            others_pos = np.concatenate([pos, robot_xy[:, None, :]], axis=1)
-            others_r = np.concatenate([self.radius, np.full((self.n, 1), robot_radius)], axis=1)
-            del others_vel
-        diff = pos[:, :, None, :] - others_pos[:, None, :, :]  # (N, P, P+1, 2), from other to me
-        dd = np.sqrt((diff * diff).sum(-1))
-        n_ij = diff / np.maximum(dd, 1e-6)[..., None]
-        rr = self.radius[:, :, None] + others_r[:, None, :]
-        speed = np.sqrt((vel * vel).sum(-1))
-        heading = vel / np.maximum(speed, 1e-6)[..., None]
-        cos_phi = -(heading[:, :, None, :] * n_ij).sum(-1)  # other in front -> cos_phi = 1
+            ox_ = np.concatenate([px, robot_xy[:, 0:1]], axis=1)
+            oy_ = np.concatenate([py, robot_xy[:, 1:2]], axis=1)
+            or_ = np.concatenate([self.radius, np.full((self.n, 1), robot_radius)], axis=1)
+        else:
+            ox_, oy_, or_ = px, py, self.radius
+        dx = px[:, :, None] - ox_[:, None, :]  # from other to me
+        dy = py[:, :, None] - oy_[:, None, :]
+        dd = np.maximum(np.sqrt(dx * dx + dy * dy), 1e-6)
+        inv = 1.0 / dd
+        nx, ny = dx * inv, dy * inv
+        gap = (self.radius[:, :, None] + or_[:, None, :]) - dd
+        speed = np.maximum(np.sqrt(vx * vx + vy * vy), 1e-6)
+        hx, hy = vx / speed, vy / speed
+        cos_phi = -(hx[:, :, None] * nx + hy[:, :, None] * ny)  # other in front -> 1
         w = prm.anisotropy + (1 - prm.anisotropy) * 0.5 * (1 + cos_phi)
-        mag = prm.a_ped * np.exp((rr - dd) / prm.b_ped) * w + prm.k_contact * np.maximum(rr - dd, 0.0)
+        contact = prm.k_contact * np.maximum(gap, 0.0)
+        mag = prm.a_ped * np.exp(gap[:, :, :p] * (1.0 / prm.b_ped)) * w[:, :, :p] + contact[:, :, :p]
+        mag[:, self._eye(p)] = 0.0  # no self-interaction
+        mag *= (dd[:, :, :p] < prm.interaction_range) & ((self.behaviour != WAYPOINT) & act)[..., None]
+        ax += (mag * nx[:, :, :p]).sum(axis=2)
+        ay += (mag * ny[:, :, :p]).sum(axis=2)
         if robot_xy is not None:  # everyone (waypoint walkers too) gives the robot room
-            rgap = rr[:, :, self.p] - dd[:, :, self.p]
-            mag[:, :, self.p] = self.awareness[:, None] * (
-                prm.a_robot * np.exp(rgap / prm.b_robot) * w[:, :, self.p] + prm.k_contact * np.maximum(rgap, 0.0))
-        mag = np.where(dd < prm.interaction_range, mag, 0.0)
-        mag[:, np.eye(self.p, mag.shape[2], dtype=bool)] = 0.0  # no self-interaction
-        f_peds = (mag[:, :, : self.p, None] * n_ij[:, :, : self.p]).sum(2)
-        acc += np.where(interacts[..., None], f_peds, 0.0)
-        if robot_xy is not None:
-            acc += np.where(act[..., None], mag[:, :, self.p, None] * n_ij[:, :, self.p], 0.0)
-        # walls and cylinders (everyone)
-        acc += self._obstacle_force(pos, walls, cylinders)
-        vel_new = vel + acc * dt
-        sp = np.sqrt((vel_new * vel_new).sum(-1))
-        cap = prm.speed_cap * self.pref
-        vel_new *= np.minimum(1.0, cap / np.maximum(sp, 1e-9))[..., None]
-        vel_new = np.where(act[..., None], vel_new, 0.0)
-        self.vel = vel_new
-        self.pos = pos + vel_new * dt
+            rg = gap[:, :, p]
+            mr = self.awareness[:, None] * (prm.a_robot * np.exp(rg * (1.0 / prm.b_robot)) * w[:, :, p]
+                                            + contact[:, :, p])
+            mr *= dd[:, :, p] < prm.interaction_range
+            ax += mr * nx[:, :, p]
+            ay += mr * ny[:, :, p]
+        fx, fy = self._obstacle_force(px, py, walls, cylinders)
+        vx = vx + (ax + fx) * dt
+        vy = vy + (ay + fy) * dt
+        sp = np.sqrt(vx * vx + vy * vy)
+        scale = np.minimum(1.0, prm.speed_cap * self.pref / np.maximum(sp, 1e-9)) * act
+        vx, vy = vx * scale, vy * scale
+        self.vel = np.stack([vx, vy], axis=-1)
+        self.pos = np.stack([px + vx * dt, py + vy * dt], axis=-1)
         # bookkeeping: goals reached / stuck walkers get new goals
-        self.slow_time = np.where(np.sqrt((vel_new * vel_new).sum(-1)) < 0.1, self.slow_time + dt, 0.0)
+        self.slow_time = np.where(sp * scale < 0.1, self.slow_time + dt, 0.0)
         reached = act & ((dist < prm.goal_reached) | (self.slow_time > prm.stuck_time_s))
         if reached.any():
             self._new_goals(reached, walls)
 
-    def _obstacle_force(self, pos: np.ndarray, walls: np.ndarray, cyls: np.ndarray) -> np.ndarray:
+    _eyes: dict[int, np.ndarray] = {}
+
+    @classmethod
+    def _eye(cls, p: int) -> np.ndarray:
+        if p not in cls._eyes:
+            cls._eyes[p] = np.eye(p, dtype=bool)
+        return cls._eyes[p]
+
+    def _obstacle_force(self, px: np.ndarray, py: np.ndarray, walls: np.ndarray,
+                        cyls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         prm = self.params
-        acc = np.zeros_like(pos)
+        fx, fy = np.zeros_like(px), np.zeros_like(py)
         r = self.radius[..., None]
+        pxe, pye = px[..., None], py[..., None]
         if walls.shape[1]:
             x1, y1 = walls[:, None, :, 0], walls[:, None, :, 1]
             dx, dy = walls[:, None, :, 2] - x1, walls[:, None, :, 3] - y1
             ll = np.maximum(dx * dx + dy * dy, 1e-12)
-            px, py = pos[..., 0:1], pos[..., 1:2]
-            t = np.clip(((px - x1) * dx + (py - y1) * dy) / ll, 0.0, 1.0)
-            ox, oy = px - (x1 + t * dx), py - (y1 + t * dy)
+            t = np.clip(((pxe - x1) * dx + (pye - y1) * dy) / ll, 0.0, 1.0)
+            ox, oy = pxe - (x1 + t * dx), pye - (y1 + t * dy)
             dist = np.maximum(np.sqrt(ox * ox + oy * oy), 1e-6)
-            mag = prm.a_wall * np.exp((r - dist) / prm.b_wall) + prm.k_contact * np.maximum(r - dist, 0.0)
-            mag = np.where(dist < 2.0, mag, 0.0)
-            acc[..., 0] += (mag * ox / dist).sum(-1)
-            acc[..., 1] += (mag * oy / dist).sum(-1)
+            g = r - dist
+            mag = (prm.a_wall * np.exp(g * (1.0 / prm.b_wall)) + prm.k_contact * np.maximum(g, 0.0)) / dist
+            mag *= dist < 2.0
+            fx += (mag * ox).sum(-1)
+            fy += (mag * oy).sum(-1)
         if cyls.shape[1]:
-            ox = pos[..., 0:1] - cyls[:, None, :, 0]
-            oy = pos[..., 1:2] - cyls[:, None, :, 1]
+            ox = pxe - cyls[:, None, :, 0]
+            oy = pye - cyls[:, None, :, 1]
             dc = np.maximum(np.sqrt(ox * ox + oy * oy), 1e-6)
-            gap = dc - cyls[:, None, :, 2]
-            mag = prm.a_wall * np.exp((r - gap) / prm.b_wall) + prm.k_contact * np.maximum(r - gap, 0.0)
-            mag = np.where(gap < 2.0, mag, 0.0)
-            acc[..., 0] += (mag * ox / dc).sum(-1)
-            acc[..., 1] += (mag * oy / dc).sum(-1)
-        return acc
+            g = r - (dc - cyls[:, None, :, 2])
+            mag = (prm.a_wall * np.exp(g * (1.0 / prm.b_wall)) + prm.k_contact * np.maximum(g, 0.0)) / dc
+            mag *= g > -2.0
+            fx += (mag * ox).sum(-1)
+            fy += (mag * oy).sum(-1)
+        return fx, fy
 
     def _new_goals(self, reached: np.ndarray, walls: np.ndarray) -> None:
         ei, pi = np.nonzero(reached)

@@ -519,11 +519,14 @@ def geodesic_field(free: np.ndarray, src: tuple[int, int], res: float) -> np.nda
     blocked = ~free
     diag = np.float32(res * math.sqrt(2.0))
     straight = np.float32(res)
+    best = np.empty_like(inner)
+    tmp = np.empty_like(inner)
+    views = [(g[1 + di : h + 1 + di, 1 + dj : w + 1 + dj], diag if di and dj else straight) for di, dj in _NEIGHBOURS]
     for _ in range(4 * (h + w)):
-        best = inner.copy()
-        for di, dj in _NEIGHBOURS:
-            cost = diag if di and dj else straight
-            np.minimum(best, g[1 + di : h + 1 + di, 1 + dj : w + 1 + dj] + cost, out=best)
+        best[...] = inner
+        for view, cost in views:
+            np.add(view, cost, out=tmp)
+            np.minimum(best, tmp, out=best)
         best[blocked] = np.inf
         if np.array_equal(best, inner):
             break
@@ -693,11 +696,11 @@ def _spawn_peds(rng, cfg: WorldConfig, points: np.ndarray, start: np.ndarray, go
     speed = rng.uniform(cfg.ped_speed[0], cfg.ped_speed[1], n)
     beh = np.array([BEHAVIOURS[names[k]] for k in rng.choice(len(names), n, p=weights / weights.sum())]
                    if n and weights.sum() > 0 else [SOCIAL] * n, dtype=np.int64)
-    goals = np.zeros((n, 2))
-    for k in range(n):  # a visible goal: walkers do not aim through walls
-        cand = points[rng.integers(len(points), size=8)]
-        blocked = segments_cross(np.broadcast_to(positions[k], cand.shape), cand, walls_for_los[None])
-        goals[k] = cand[int(np.argmax(~blocked))] if not blocked.all() else cand[0]
+    # a visible goal: the first of 8 candidates not behind a wall (walkers do not aim through walls)
+    cand = points[rng.integers(len(points), size=(n, 8))] if n else np.zeros((0, 8, 2))
+    blocked = segments_cross(np.broadcast_to(positions[:, None, :], cand.shape), cand, walls_for_los[None, None])
+    first = np.where(blocked.all(axis=1), 0, np.argmax(~blocked, axis=1))
+    goals = cand[np.arange(n), first] if n else np.zeros((0, 2))
     waypoints = np.repeat(positions[:, None, :], 2, axis=1)
     if flow is not None and n:
         (x0, x1), (y0, y1) = flow

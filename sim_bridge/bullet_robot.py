@@ -31,7 +31,10 @@ class RobotGeometry:
     wheel_mass: float = 0.4
     #: Moment of inertia of one wheel about its axle incl. the motor rotor reflected through the gear.
     wheel_inertia: float = 0.0005
-    #: Rolling resistance coefficient C_rr (resisting force = C_rr x normal force).
+    #: (The wheels have no spinning friction either: tyre scrub when turning is not in the energy model.)
+    #: Rolling resistance coefficient C_rr (resisting force = C_rr x normal force). Not in the URDF: Bullet's
+    #: rolling friction under-resists by a load- and motion-dependent factor (about 0.74 driving straight,
+    #: less turning), so bullet_world applies C_rr N r as a torque on each wheel from its contact force.
     rolling_resistance: float = 0.02
     body_height: float = 0.15
     #: Height of the body's underside above the ground.
@@ -73,8 +76,6 @@ def diff_drive_urdf(g: RobotGeometry) -> str:
     bx, by, bz = _cyl_inertia(body_mass, g.radius, g.body_height)
     wx, _, _ = _cyl_inertia(g.wheel_mass, g.wheel_radius, g.wheel_width)
     wz = g.wheel_inertia
-    # Bullet's rolling friction is a length: resisting torque = coefficient x normal force.
-    roll = g.rolling_resistance * g.wheel_radius
     caster_x = g.radius - g.caster_radius - 0.01
     caster_z = g.caster_radius + g.caster_gap - g.wheel_radius
     cm = 0.05
@@ -89,8 +90,8 @@ def diff_drive_urdf(g: RobotGeometry) -> str:
     <visual><origin rpy="{math.pi / 2} 0 0"/><geometry>
       <cylinder radius="{g.wheel_radius}" length="{g.wheel_width}"/></geometry></visual>
     <collision><geometry><sphere radius="{g.wheel_radius}"/></geometry></collision>
-    <contact><lateral_friction value="1.0"/><rolling_friction value="{roll:.6g}"/>
-      <spinning_friction value="0.001"/></contact>
+    <contact><lateral_friction value="1.0"/><rolling_friction value="0.0"/>
+      <spinning_friction value="0.0"/></contact>
   </link>
   <joint name="{side}_wheel_joint" type="continuous">
     <parent link="base_link"/><child link="{side}_wheel"/>

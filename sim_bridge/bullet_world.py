@@ -209,6 +209,7 @@ class BulletWorld:
         self._power_buf: list[tuple[float, float, float, float]] = []
         self.contact_steps = 0
         self.max_contact_force = 0.0
+        self._wheel_load: dict[int, float] = {}
 
         self.plane = pb.createMultiBody(
             0, pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=cid), physicsClientId=cid
@@ -297,6 +298,9 @@ class BulletWorld:
         }
         self.left = BulletWheel(self, joints[LEFT_WHEEL_JOINT])
         self.right = BulletWheel(self, joints[RIGHT_WHEEL_JOINT])
+        # pybullet damps every body's velocities by default (0.04): a phantom drag the energy model lacks
+        for link in range(-1, pb.getNumJoints(self.robot, physicsClientId=cid)):
+            pb.changeDynamics(self.robot, link, linearDamping=0.0, angularDamping=0.0, physicsClientId=cid)
         for w in (self.left, self.right):
             w.command(0.0, 0.0, powered=False)  # no default motor: wheels roll free until an axis arms
         # base COM offset from the link frame (URDF inertial origin): poses are reported for the link frame
@@ -363,6 +367,7 @@ class BulletWorld:
                 self._place_peds()
             elif self.steps % self._place_every == 0:
                 self._place_peds()
+        self._apply_rolling_resistance()
         pb.stepSimulation(physicsClientId=cid)
         self.steps += 1
         self.t = self.steps * self.dt
@@ -394,14 +399,33 @@ class BulletWorld:
         self._flush_energy()
         return self._energy_j
 
+    def _apply_rolling_resistance(self) -> None:
+        """Rolling resistance C_rr N r on each wheel, against its spin, N = its ground contact force of the
+        last step (external forces last one step in pybullet, so this is applied before every step)."""
+        cid = self.cid
+        _, orn = pb.getBasePositionAndOrientation(self.robot, physicsClientId=cid)
+        axle = np.array(pb.getMatrixFromQuaternion(orn)).reshape(3, 3)[:, 1]  # wheel joint axis (+y), world
+        k = self.robot_spec.rolling_resistance * self.geometry.wheel_radius
+        for w in (self.left, self.right):
+            n = self._wheel_load.get(w.joint, 0.0)
+            if n <= 0.0:
+                continue
+            _, vel, _, _ = pb.getJointState(self.robot, w.joint, physicsClientId=cid)
+            tau = -k * n * math.tanh(vel / 0.05)  # smooth sign: no chatter at standstill
+            pb.applyExternalTorque(self.robot, w.joint, (tau * axle).tolist(), pb.WORLD_FRAME, physicsClientId=cid)
+
     def _robot_touches(self) -> bool:
         pts = pb.getContactPoints(bodyA=self.robot, physicsClientId=self.cid)
         touching = False
+        load: dict[int, float] = {}
         for c in pts:
+            if c[2] == self.plane:
+                load[c[3]] = load.get(c[3], 0.0) + c[9]
             # c[8] = contact distance; Bullet also lists points up to its margin apart: count only touches
-            if c[2] != self.plane and c[8] <= 0.0:
+            elif c[8] <= 0.0:
                 touching = True
                 self.max_contact_force = max(self.max_contact_force, c[9])
+        self._wheel_load = load
         return touching
 
     @property

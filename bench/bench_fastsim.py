@@ -33,6 +33,7 @@ def bench(n_envs: int, steps: int, env_type: str, peds: int, image: ImageSpec | 
     for k in range(20):  # warm-up
         sim.step(acts[k])
     resets = 0
+    sim.reset_time_s = 0.0
     c0 = time.process_time()
     t0 = time.perf_counter()
     for k in range(steps):
@@ -40,12 +41,13 @@ def bench(n_envs: int, steps: int, env_type: str, peds: int, image: ImageSpec | 
         resets += int((term | trunc).sum())
     wall = time.perf_counter() - t0
     cpu = time.process_time() - c0
+    gen = sim.reset_time_s
     t1 = time.perf_counter()
     for s in range(10):
         make_scenario(types[s % len(types)], 10_000 + s, cfgs[types[s % len(types)]])
     gen_ms = (time.perf_counter() - t1) / 10 * 1e3
     return {"steps_per_s": n_envs * steps / wall, "steps_per_cpu_s": n_envs * steps / cpu, "resets": resets,
-            "scenario_ms": gen_ms,
+            "scenario_ms": gen_ms, "steps_per_s_no_reset": n_envs * steps / max(wall - gen, 1e-9),
             "ms_per_vec_step": wall / steps * 1e3}
 
 
@@ -67,6 +69,7 @@ def main() -> None:
         r = bench(a.envs, a.steps, a.env_type, a.peds, img)
         print(f"{name:<12} envs={a.envs} beams=720 peds={a.peds} type={a.env_type}: "
               f"{r['steps_per_s']:,.0f} env steps/s wall, {r['steps_per_cpu_s']:,.0f} per CPU-second "
+              f"{r['steps_per_s_no_reset']:,.0f} wall excluding scenario generation "
               f"({r['ms_per_vec_step']:.2f} ms wall per vector step, "
               f"{r['resets']} auto-resets in the timed window; scenario generation {r['scenario_ms']:.1f} ms each)")
 

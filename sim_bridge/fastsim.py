@@ -17,6 +17,7 @@
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Sequence
 from dataclasses import replace
 
@@ -312,6 +313,7 @@ class VecNavSim:
         self.field_origin = np.zeros((n, 2))
         self.field_res = np.ones(n)
         self._episode_counter = 0
+        self.reset_time_s = 0.0  # wall time spent generating scenarios (benchmarks report it apart)
         self._rng = np.random.default_rng(seed)
         self._last_lidar = np.full((n, lid.beams), np.inf, dtype=F32)
         self._zero_stats(np.ones(n, bool))
@@ -404,11 +406,13 @@ class VecNavSim:
         return replace(sc, peds=peds)
 
     def _new_episodes(self, idx: np.ndarray) -> None:
+        t0 = time.perf_counter()
         for i in idx:
             s = episode_seed(self.split, self.seed, self._episode_counter)
             self._episode_counter += 1
             t = self.env_types[i]
             self.load_scenario(int(i), make_scenario(t, s, self.configs[t]))
+        self.reset_time_s += time.perf_counter() - t0
 
     # --- sensing --------------------------------------------------------------------------------------
     def _circles(self, idx: np.ndarray | slice) -> np.ndarray:
@@ -529,19 +533,27 @@ class VecNavSim:
         v_cmd = np.clip(np.asarray(v, np.float64), -rb.v_max, rb.v_max)
         w_cmd = np.clip(np.asarray(omega, np.float64), -rb.omega_max, rb.omega_max)
         dt = self.control_period_s / self.substeps
-        energy = np.zeros(self.n_envs)
+        vms, wms, accs, alphas = [], [], [], []
         for _ in range(self.substeps):
             v0, w0 = self.vel[:, 0], self.vel[:, 1]
             v1 = v0 + np.clip(v_cmd - v0, -rb.accel_max * dt, rb.accel_max * dt)
             w1 = w0 + np.clip(w_cmd - w0, -rb.alpha_max * dt, rb.alpha_max * dt)
             vm, wm = 0.5 * (v0 + v1), 0.5 * (w0 + w1)
-            energy += drive_power(vm, wm, (v1 - v0) / dt, (w1 - w0) / dt, rb) * dt
+            vms.append(vm)
+            wms.append(wm)
+            accs.append((v1 - v0) / dt)
+            alphas.append((w1 - w0) / dt)
             yaw_mid = self.pose[:, 2] + 0.5 * wm * dt
             self.pose[:, 0] += vm * dt * np.cos(yaw_mid)
             self.pose[:, 1] += vm * dt * np.sin(yaw_mid)
             self.pose[:, 2] = np.mod(self.pose[:, 2] + wm * dt + math.pi, 2 * math.pi) - math.pi
             self.path_len += np.abs(vm) * dt
             self.vel[:, 0], self.vel[:, 1] = v1, w1
+        # one vectorised power evaluation for all substeps (same numbers as one call per substep)
+        power = drive_power(np.stack(vms), np.stack(wms), np.stack(accs), np.stack(alphas), rb) * dt
+        energy = np.zeros(self.n_envs)
+        for row in power:
+            energy += row
         # pedestrians: one social-force step per control period (stable at 0.1 s; see pedestrians.py)
         self.peds.step(self.control_period_s, self.walls, self.cyls, self.pose[:, :2], None, rb.radius)
         self.t += self.control_period_s

@@ -24,6 +24,8 @@ import numpy as np
 
 from .worlds import FLOW, SOCIAL, WAYPOINT, Scenario, segments_cross
 
+GOAL_CANDIDATES = 8  # hashed candidate goal points per re-draw; the first visible one is taken
+GOAL_TABLE = 48  # re-draws per pedestrian precomputed at load (hashing per step is many tiny numpy calls)
 FAR = 1.0e4  # where padding (inactive pedestrians / missing geometry) lives: beyond every sensor
 
 
@@ -82,12 +84,13 @@ class PedestrianBatch:
         self.points = np.zeros((n, g, 2))
         self.n_points = np.ones(n, dtype=np.int64)
         self.awareness = np.zeros(n)
+        self._goal_table = np.zeros((n, p, GOAL_TABLE, GOAL_CANDIDATES), dtype=np.int64)
 
     def _grow(self, p: int, g: int) -> None:
         if p <= self.p and g <= self.points.shape[1]:
             return
         old = {k: getattr(self, k) for k in ("pos", "vel", "radius", "pref", "goal", "behaviour", "waypoints",
-                                              "leg", "active", "slow_time", "count", "points")}
+                                              "leg", "active", "slow_time", "count", "points", "_goal_table")}
         seed, n_points, aw = self.seed, self.n_points, self.awareness
         self._alloc(max(p, self.p), max(g, self.points.shape[1]))
         for k, v in old.items():
@@ -127,6 +130,9 @@ class PedestrianBatch:
             self.points[i, :npts] = sc.ped_goal_points
         self.n_points[i] = max(npts, 1)
         self.awareness[i] = sc.ped_robot_awareness
+        ped, cnt = np.meshgrid(np.arange(self.p), np.arange(GOAL_TABLE), indexing="ij")
+        self._goal_table[i] = self._goal_indices(np.full(ped.size, i), ped.ravel(), cnt.ravel()).reshape(
+            self.p, GOAL_TABLE, GOAL_CANDIDATES)
 
     # --------------------------------------------------------------------------------------------------
     def step(self, dt: float, walls: np.ndarray, cylinders: np.ndarray, robot_xy: np.ndarray | None = None,
@@ -192,6 +198,11 @@ class PedestrianBatch:
         if reached.any():
             self._new_goals(reached, walls)
 
+    def _goal_indices(self, e: np.ndarray, ped: np.ndarray, cnt: np.ndarray) -> np.ndarray:
+        """(len(e), GOAL_CANDIDATES) candidate indices into env e's goal points for draw number cnt."""
+        h = _hash(self.seed[e][:, None], ped[:, None], cnt[:, None], np.arange(GOAL_CANDIDATES)[None, :])
+        return (h % self.n_points[e][:, None].astype(np.uint64)).astype(np.int64)
+
     _eyes: dict[int, np.ndarray] = {}
 
     @classmethod
@@ -207,17 +218,28 @@ class PedestrianBatch:
         r = self.radius[..., None]
         pxe, pye = px[..., None], py[..., None]
         if walls.shape[1]:
-            x1, y1 = walls[:, None, :, 0], walls[:, None, :, 1]
-            dx, dy = walls[:, None, :, 2] - x1, walls[:, None, :, 3] - y1
-            ll = np.maximum(dx * dx + dy * dy, 1e-12)
-            t = np.clip(((pxe - x1) * dx + (pye - y1) * dy) / ll, 0.0, 1.0)
-            ox, oy = pxe - (x1 + t * dx), pye - (y1 + t * dy)
-            dist = np.maximum(np.sqrt(ox * ox + oy * oy), 1e-6)
-            g = r - dist
-            mag = (prm.a_wall * np.exp(g * (1.0 / prm.b_wall)) + prm.k_contact * np.maximum(g, 0.0)) / dist
-            mag *= dist < 2.0
-            fx += (mag * ox).sum(-1)
-            fy += (mag * oy).sum(-1)
+            # only (pedestrian, wall) pairs whose bounding boxes are within the 2 m force range
+            lo_x = np.minimum(walls[..., 0], walls[..., 2])[:, None, :] - 2.0
+            hi_x = np.maximum(walls[..., 0], walls[..., 2])[:, None, :] + 2.0
+            lo_y = np.minimum(walls[..., 1], walls[..., 3])[:, None, :] - 2.0
+            hi_y = np.maximum(walls[..., 1], walls[..., 3])[:, None, :] + 2.0
+            near = (pxe > lo_x) & (pxe < hi_x) & (pye > lo_y) & (pye < hi_y)
+            e, i, m = np.nonzero(near)
+            if len(e):
+                w = walls[e, m]
+                x1, y1 = w[:, 0], w[:, 1]
+                dx, dy = w[:, 2] - x1, w[:, 3] - y1
+                qx, qy = px[e, i], py[e, i]
+                ll = np.maximum(dx * dx + dy * dy, 1e-12)
+                t = np.clip(((qx - x1) * dx + (qy - y1) * dy) / ll, 0.0, 1.0)
+                ox, oy = qx - (x1 + t * dx), qy - (y1 + t * dy)
+                dist = np.maximum(np.sqrt(ox * ox + oy * oy), 1e-6)
+                g = self.radius[e, i] - dist
+                mag = (prm.a_wall * np.exp(g * (1.0 / prm.b_wall)) + prm.k_contact * np.maximum(g, 0.0)) / dist
+                mag *= dist < 2.0
+                flat = e * px.shape[1] + i
+                fx += np.bincount(flat, mag * ox, px.size).reshape(px.shape)
+                fy += np.bincount(flat, mag * oy, px.size).reshape(px.shape)
         if cyls.shape[1]:
             ox = pxe - cyls[:, None, :, 0]
             oy = pye - cyls[:, None, :, 1]
@@ -239,10 +261,11 @@ class PedestrianBatch:
         # others: 8 hashed candidate points, first visible one wins (walkers do not aim through walls)
         oe, op = ei[~flow], pi[~flow]
         if len(oe):
-            k = 8
             cnt = self.count[oe, op]
-            h = _hash(self.seed[oe][:, None], op[:, None], cnt[:, None], np.arange(k)[None, :])
-            idx = (h % self.n_points[oe][:, None].astype(np.uint64)).astype(np.int64)
+            idx = self._goal_table[oe, op, np.minimum(cnt, GOAL_TABLE - 1)]
+            late = cnt >= GOAL_TABLE - 1  # beyond the precomputed table: hash directly (same numbers)
+            if late.any():
+                idx[late] = self._goal_indices(oe[late], op[late], cnt[late])
             cand = self.points[oe[:, None], idx]  # (R, k, 2)
             blocked = segments_cross(
                 np.broadcast_to(self.pos[oe, op][:, None, :], cand.shape), cand, walls[oe][:, None, :, :]

@@ -31,6 +31,7 @@ from hdlrm.runtime.model_meta import ImageSpec
 
 from .bullet_robot import LEFT_WHEEL_JOINT, RIGHT_WHEEL_JOINT, RobotGeometry, diff_drive_urdf
 from .energy import wheel_power
+from .fastsim import CAMERA_HEIGHT, CAMERA_HFOV, CLASS_RGB
 from .pedestrians import PedestrianModel
 from .worlds import RobotSpec, Scenario, box_segments
 
@@ -39,6 +40,8 @@ WALL_HALF_THICKNESS = 0.002
 CYLINDER_SIDES = 64
 #: Pedestrians are 24-gon prisms: radial error <= 0.43 % of the radius (1 mm at 0.25 m).
 PED_SIDES = 24
+#: Surface classes (rows of fastsim.CLASS_RGB): the camera paints them in the fast simulator's colours.
+CLASS_WALL, CLASS_BOX, CLASS_CYLINDER, CLASS_PED, CLASS_FLOOR = 0, 1, 2, 3, 4
 #: Vertices per static mesh body (pybullet's createCollisionShape limits the size of one mesh).
 MESH_CHUNK_VERTICES = 4000
 
@@ -104,6 +107,10 @@ def _cylinder_poly(cyl: np.ndarray) -> np.ndarray:
     return _circle_poly(float(x), float(y), float(r), CYLINDER_SIDES)
 
 
+def _rgba(cls: int) -> list[float]:
+    return [*(float(c) for c in CLASS_RGB[cls]), 1.0]
+
+
 def split_walls(sc: Scenario) -> np.ndarray:
     """The wall segments that are not edges of the scenario's boxes (boxes are built as solid prisms)."""
     walls = sc.walls
@@ -113,14 +120,15 @@ def split_walls(sc: Scenario) -> np.ndarray:
     return walls
 
 
-def static_prisms(sc: Scenario) -> list[np.ndarray]:
-    polys: list[np.ndarray] = []
+def static_prisms(sc: Scenario) -> list[tuple[np.ndarray, int]]:
+    """(polygon, surface class) of every static obstacle; classes index fastsim.CLASS_RGB."""
+    polys: list[tuple[np.ndarray, int]] = []
     for seg in split_walls(sc):
         p = _segment_poly(seg, WALL_HALF_THICKNESS)
         if p is not None:
-            polys.append(p)
-    polys += [_box_poly(b) for b in sc.boxes]
-    polys += [_cylinder_poly(c) for c in sc.cylinders]
+            polys.append((p, CLASS_WALL))
+    polys += [(_box_poly(b), CLASS_BOX) for b in sc.boxes]
+    polys += [(_cylinder_poly(c), CLASS_CYLINDER) for c in sc.cylinders]
     return polys
 
 
@@ -211,8 +219,16 @@ class BulletWorld:
         self.max_contact_force = 0.0
         self._wheel_load: dict[int, float] = {}
 
+        floor_vis = -1
+        if self.camera_spec is not None:  # TinyRenderer draws visual shapes only: give the floor one
+            x0, y0, x1, y1 = scenario.bounds
+            floor_vis = pb.createVisualShape(
+                pb.GEOM_BOX, halfExtents=[(x1 - x0) / 2 + 20, (y1 - y0) / 2 + 20, 0.001],
+                visualFramePosition=[(x0 + x1) / 2, (y0 + y1) / 2, -0.001], rgbaColor=_rgba(CLASS_FLOOR),
+                physicsClientId=cid,
+            )
         self.plane = pb.createMultiBody(
-            0, pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=cid), physicsClientId=cid
+            0, pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=cid), floor_vis, physicsClientId=cid
         )
         self.static_bodies = self._build_static(scenario)
         self.ped_model = PedestrianModel(scenario)
@@ -230,7 +246,7 @@ class BulletWorld:
         tris: list[np.ndarray] = []
         count = 0
 
-        def flush() -> None:
+        def flush(cls: int) -> None:
             nonlocal verts, tris, count
             if not verts:
                 return
@@ -239,20 +255,23 @@ class BulletWorld:
             col = pb.createCollisionShape(pb.GEOM_MESH, vertices=v, indices=i, physicsClientId=cid)
             vis = -1
             if self.camera_spec is not None:
-                vis = pb.createVisualShape(
-                    pb.GEOM_MESH, vertices=v, indices=i, rgbaColor=[0.7, 0.7, 0.75, 1], physicsClientId=cid
-                )
+                vis = pb.createVisualShape(pb.GEOM_MESH, vertices=v, indices=i, rgbaColor=_rgba(cls),
+                                           physicsClientId=cid)
             bodies.append(pb.createMultiBody(0, col, vis, physicsClientId=cid))
             verts, tris, count = [], [], 0
 
-        for poly in static_prisms(sc):
-            v, t = _prism(poly, h)
-            if count + len(v) > MESH_CHUNK_VERTICES:
-                flush()
-            verts.append(v)
-            tris.append(t + count)
-            count += len(v)
-        flush()
+        prisms = static_prisms(sc)
+        for cls in (CLASS_WALL, CLASS_BOX, CLASS_CYLINDER):  # one mesh (or a few) per surface class
+            for poly, c in prisms:
+                if c != cls:
+                    continue
+                v, t = _prism(poly, h)
+                if count + len(v) > MESH_CHUNK_VERTICES:
+                    flush(cls)
+                verts.append(v)
+                tris.append(t + count)
+                count += len(v)
+            flush(cls)
         return bodies
 
     def _build_peds(self, sc: Scenario) -> list[int]:
@@ -271,7 +290,7 @@ class BulletWorld:
             vis = -1
             if self.camera_spec is not None:
                 vis = pb.createVisualShape(
-                    pb.GEOM_MESH, vertices=v.tolist(), indices=t.ravel().tolist(), rgbaColor=[0.2, 0.4, 0.9, 1],
+                    pb.GEOM_MESH, vertices=v.tolist(), indices=t.ravel().tolist(), rgbaColor=_rgba(CLASS_PED),
                     physicsClientId=cid,
                 )
             x, y = peds.positions[k]
@@ -298,6 +317,10 @@ class BulletWorld:
         }
         self.left = BulletWheel(self, joints[LEFT_WHEEL_JOINT])
         self.right = BulletWheel(self, joints[RIGHT_WHEEL_JOINT])
+        if self.camera_spec is not None:
+            # the camera sits inside the body: make the robot invisible to it, as in the fast simulator
+            for link in range(-1, pb.getNumJoints(self.robot, physicsClientId=cid)):
+                pb.changeVisualShape(self.robot, link, rgbaColor=[1, 1, 1, 0], physicsClientId=cid)
         # pybullet damps every body's velocities by default (0.04): a phantom drag the energy model lacks
         for link in range(-1, pb.getNumJoints(self.robot, physicsClientId=cid)):
             pb.changeDynamics(self.robot, link, linearDamping=0.0, angularDamping=0.0, physicsClientId=cid)
@@ -457,18 +480,19 @@ class BulletWorld:
         return r.astype(np.float32)
 
     def camera(self) -> tuple[np.ndarray, np.ndarray]:
-        """(depth (H, W) float32 metres along the optical axis, rgb (H, W, 3) uint8) from a forward camera
-        at the LiDAR's height. Requires ``camera=ImageSpec(...)`` at construction."""
+        """(depth (H, W) float32 metres along the optical axis, +inf = nothing within depth_max; rgb (H, W, 3)
+        uint8) from a forward camera placed as the fast simulator's. Needs ``camera=ImageSpec(...)``."""
         spec = self.camera_spec
         if spec is None:
             raise RuntimeError("this world was built without a camera (pass camera=ImageSpec(...))")
         st = self.robot_state()
-        z = self.geometry.lidar_height
+        z = CAMERA_HEIGHT  # the fast simulator's pinhole: robot centre, this height, straight ahead, 90 deg
         eye = [st.x, st.y, z]
         target = [st.x + math.cos(st.yaw), st.y + math.sin(st.yaw), z]
         near, far = 0.05, spec.depth_max
         view = pb.computeViewMatrix(eye, target, [0, 0, 1], physicsClientId=self.cid)
-        proj = pb.computeProjectionMatrixFOV(90.0, spec.width / spec.height, near, far, physicsClientId=self.cid)
+        proj = pb.computeProjectionMatrixFOV(math.degrees(CAMERA_HFOV), spec.width / spec.height, near, far,
+                                             physicsClientId=self.cid)
         _, _, rgba, depth_buf, _ = pb.getCameraImage(
             spec.width, spec.height, view, proj, renderer=pb.ER_TINY_RENDERER, physicsClientId=self.cid
         )

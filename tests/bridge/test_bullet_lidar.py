@@ -45,3 +45,27 @@ def test_lidar_matches_fast_sim(env_type):
         assert within / total >= 0.99, f"{env_type}: only {within / total:.4f} of beams within 2 cm"
     finally:
         world.close()
+
+
+def test_camera_depth_matches_fast_sim_render():
+    from hdlrm.runtime.model_meta import ImageSpec
+    from hdlrm.sim_bridge.fastsim import render_camera
+
+    sc = make_scenario("structured", EVAL_SEED_OFFSET + 1)
+    spec = ImageSpec(kind="depth")  # 128 x 128
+    world = BulletWorld(sc, camera=spec)
+    try:
+        depth, rgb = world.camera()
+    finally:
+        world.close()
+    x, y, yaw = sc.start
+    circles = np.concatenate([sc.cylinders.reshape(-1, 3), np.c_[sc.peds.positions, sc.peds.radius]])[None]
+    m = sc.walls.shape[0] + circles.shape[1]
+    want = render_camera(np.array([x]), np.array([y]), np.array([yaw]), sc.walls[None], circles,
+                         np.full((1, m), sc.obstacle_height), np.zeros((1, m), np.int64), spec)[0, 0]
+    got = np.minimum(depth, spec.depth_max) / spec.depth_max
+    assert depth.shape == (128, 128) and rgb.shape == (128, 128, 3) and rgb.dtype == np.uint8
+    # the same 2.5D world through the same pinhole: ray-cast pixel centres vs rasterised triangles differ
+    # by up to a pixel at wall tops and on the floor; elsewhere depths agree within 3 % + 2 cm
+    err = np.abs(got - want) * spec.depth_max
+    assert np.mean(err < 0.03 * want * spec.depth_max + 0.02) >= 0.95

@@ -81,7 +81,7 @@ class SensorFrame:
     t: float  # simulation time (s), continuous across episodes
     ranges: np.ndarray  # (beams,) float32 m, +inf = no return
     state: RobotState
-    depth: np.ndarray | None = None  # (H, W) float32 m
+    depth: np.ndarray | None = None  # (H, W) float32 m; only on frames where the camera rendered
     rgb: np.ndarray | None = None  # (H, W, 3) uint8
 
 
@@ -168,6 +168,7 @@ class BridgeSim:
         physics_hz: float = 240.0,
         sensor_hz: float = 30.0,
         camera: ImageSpec | None = None,
+        camera_hz: float = 10.0,
         lidar_noise: bool = True,
     ):
         if sensor_hz <= 0 or physics_hz < sensor_hz:
@@ -187,6 +188,9 @@ class BridgeSim:
         self.odrives = SimulatedOdrives(bus, list(self.axes), self.odrive_cfg)
         self.sensor_period = 1.0 / sensor_hz
         self.camera = camera
+        # TinyRenderer costs ~15 ms a frame: render at the control rate, not the LiDAR's
+        self.camera_period = 1.0 / camera_hz
+        self._next_camera = 0.0
         self._t_offset = 0.0  # sim time of the finished episodes: the clock never goes back
         self._start(scenario)
 
@@ -244,8 +248,9 @@ class BridgeSim:
         self._next_frame += self.sensor_period
         st = w.robot_state()
         depth = rgb = None
-        if self.camera is not None:
+        if self.camera is not None and self.t >= self._next_camera - 1e-9:
             depth, rgb = w.camera()
+            self._next_camera = self.t + self.camera_period - 1e-9
         frame = SensorFrame(self.t, w.lidar(), st, depth, rgb)
         self.monitor.update(w.t, st, w.ped_positions(), w.energy_j, self._touched)
         self._touched = False

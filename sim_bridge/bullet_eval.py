@@ -21,7 +21,7 @@ import can
 import numpy as np
 
 from hdlrm.runtime.can_motor import wheel_speeds
-from hdlrm.runtime.model_meta import ScanSpec, StateSpec
+from hdlrm.runtime.model_meta import ImageSpec, ScanSpec, StateSpec
 from hdlrm.runtime.observation import ScanBinner, ScanHistory, build_state, scan_to_model
 
 from .baselines import OnnxNavPolicy, make_policy
@@ -41,6 +41,14 @@ def _record(r: Any) -> EpisodeRecord:
         path_length=r.path_length, shortest_path_length=r.shortest_path_length, energy_j=r.energy_j,
         time_s=r.time_s, frames=r.frames, contact_frames=r.contact_frames, min_ped_distance=r.min_ped_distance,
     )
+
+
+def _image_input(depth: np.ndarray, rgb: np.ndarray | None, spec: ImageSpec) -> np.ndarray:
+    """(1, C, H, W) as the fast simulator feeds it: depth / depth_max (1 = no return), RGB / 255 first."""
+    d = np.clip(np.where(np.isfinite(depth), depth, spec.depth_max), 0, spec.depth_max) / spec.depth_max
+    if spec.kind == "depth" or rgb is None:
+        return d[None, None].astype(np.float32)
+    return np.concatenate([np.moveaxis(rgb.astype(np.float32) / 255.0, -1, 0), d[None]])[None].astype(np.float32)
 
 
 def run_pybullet(policy_spec: str, env_type: str, episodes: int, seed: int = 0, *, physics_hz: float = 240.0,
@@ -69,8 +77,11 @@ def run_pybullet(policy_spec: str, env_type: str, episodes: int, seed: int = 0, 
             history = ScanHistory(scan_spec)
             policy.reset(1)
             next_act = 0.0
+            depth = rgb = None
             while bridge.done is None:
                 frame = bridge.advance()
+                if frame.depth is not None:
+                    depth, rgb = frame.depth, frame.rgb
                 if bridge.done is not None or bridge.episode_t + 1e-9 < next_act:
                     continue
                 next_act += period
@@ -80,9 +91,8 @@ def run_pybullet(policy_spec: str, env_type: str, episodes: int, seed: int = 0, 
                     "scan": history.push(frame.t, scan_frame)[None],
                     "state": build_state(st.x, st.y, st.yaw, *sc.goal, st.v, st.omega, state_spec)[None],
                 }
-                if image is not None and frame.depth is not None:
-                    d = np.where(np.isfinite(frame.depth), frame.depth, image.depth_max)
-                    obs["image"] = (np.clip(d, 0, image.depth_max) / image.depth_max)[None, None].astype(np.float32)
+                if image is not None and depth is not None:
+                    obs["image"] = _image_input(depth, rgb, image)
                 raw = {
                     "ranges": frame.ranges[None].astype(np.float32), "pose": np.array([[st.x, st.y, st.yaw]]),
                     "velocity": np.array([[st.v, st.omega]]), "goal": np.array([sc.goal], dtype=np.float64),

@@ -68,8 +68,8 @@ def main() -> None:
     for name, img in modes:
         r = bench(a.envs, a.steps, a.env_type, a.peds, img)
         print(f"{name:<12} envs={a.envs} beams=720 peds={a.peds} type={a.env_type}: "
-              f"{r['steps_per_s']:,.0f} env steps/s wall, {r['steps_per_cpu_s']:,.0f} per CPU-second "
-              f"{r['steps_per_s_no_reset']:,.0f} wall excluding scenario generation "
+              f"{r['steps_per_s']:,.0f} env steps/s wall, {r['steps_per_cpu_s']:,.0f} per CPU-second, "
+              f"{r['steps_per_s_no_reset']:,.0f} wall excluding scenario generation; "
               f"({r['ms_per_vec_step']:.2f} ms wall per vector step, "
               f"{r['resets']} auto-resets in the timed window; scenario generation {r['scenario_ms']:.1f} ms each)")
 

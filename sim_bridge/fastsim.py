@@ -52,6 +52,17 @@ def episode_seed(split: str, seed: int, k: int) -> int:
 # ray casting
 # ------------------------------------------------------------------------------------------------------
 
+_BEAM_TABLES: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _beam_table(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """cos / sin of k * 2 pi / n, float32, cached."""
+    if n not in _BEAM_TABLES:
+        a = np.arange(n) * (2 * math.pi / n)
+        _BEAM_TABLES[n] = (np.cos(a).astype(F32)[None, :], np.sin(a).astype(F32)[None, :])
+    return _BEAM_TABLES[n]
+
+
 def _expand(cnt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """For counts c_j: (owner index j, offset 0..c_j-1) of every expanded element."""
     total = int(cnt.sum())
@@ -70,24 +81,16 @@ def sweep_cast(px: np.ndarray, py: np.ndarray, yaw: np.ndarray, segs: np.ndarray
     n_env = len(px)
     inc = 2 * math.pi / n_beams
     base = np.asarray(yaw, dtype=np.float64) + angle_min
-    # world-frame direction of every beam of every env, gathered by flat index below
-    ang = base[:, None] + inc * np.arange(n_beams)[None, :]
-    dir_c, dir_s = np.cos(ang).astype(F32).ravel(), np.sin(ang).astype(F32).ravel()
+    # world-frame direction of every beam of every env (a rotation of the cached beam table; np.cos on
+    # N x beams float64 would cost more than the whole sweep), gathered by flat index below
+    cos_k, sin_k = _beam_table(n_beams)
+    cb, sb = np.cos(base).astype(F32)[:, None], np.sin(base).astype(F32)[:, None]
+    dir_c = (cos_k * cb - sin_k * sb).ravel()
+    dir_s = (sin_k * cb + cos_k * sb).ravel()
     out = np.full(n_env * n_beams, np.inf, dtype=F32)
-    flats, ranges = [], []
     px64, py64 = np.asarray(px, np.float64)[:, None], np.asarray(py, np.float64)[:, None]
-
-    def emit(env, lo, width, k_extra):
-        f = np.mod((lo - base[env]) / inc, n_beams)
-        k0 = np.ceil(f - 1e-9)
-        cnt = np.maximum(np.floor(f + width / inc + 1e-9) - k0 + 1, 0).astype(np.int64)
-        owner, off = _expand(cnt)
-        k = np.mod(k0.astype(np.int64), n_beams)[owner] + off
-        k -= n_beams * (k >= n_beams)  # k0 < n and cnt <= n + 1: one wrap at most
-        flat = env[owner] * n_beams + k
-        flats.append(flat)
-        ranges.append(k_extra(owner, dir_c[flat], dir_s[flat]))
-
+    envs, los, widths = [], [], []
+    n_seg = 0
     if segs.shape[1]:
         ax = segs[..., 0] - px64
         ay = segs[..., 1] - py64
@@ -97,46 +100,61 @@ def sweep_cast(px: np.ndarray, py: np.ndarray, yaw: np.ndarray, segs: np.ndarray
         t = np.clip(-(ax * dx + ay * dy) / np.where(ll > 0, ll, 1.0), 0.0, 1.0)
         near = np.hypot(ax + t * dx, ay + t * dy)
         env, m = np.nonzero((near < range_max) & (ll > 1e-12))
-        if len(env):
+        n_seg = len(env)
+        if n_seg:
             ax, ay, dx, dy = ax[env, m], ay[env, m], dx[env, m], dy[env, m]
             bx, by = ax + dx, ay + dy
             a1, a2 = np.arctan2(ay, ax), np.arctan2(by, bx)
             d = np.mod(a2 - a1 + math.pi, 2 * math.pi) - math.pi
-            lo, width = np.where(d >= 0, a1, a2), np.abs(d)
+            envs.append(env)
+            los.append(np.where(d >= 0, a1, a2))
+            widths.append(np.abs(d))
             length = np.sqrt(dx * dx + dy * dy)
             nx, ny = (-dy / length), (dx / length)
             cc = nx * ax + ny * ay
             sg = np.where(cc < 0, -1.0, 1.0)
             nx, ny, cc = (nx * sg).astype(F32), (ny * sg).astype(F32), np.abs(cc).astype(F32)
-
-            def seg_range(owner, c, s):
-                den = nx[owner] * c + ny[owner] * s
-                return cc[owner] / np.maximum(den, F32(1e-9))
-
-            emit(env, lo, width, seg_range)
-
+    n_circ = 0
     if circles.shape[1]:
         ox = circles[..., 0] - px64
         oy = circles[..., 1] - py64
         rad = circles[..., 2]
         dist = np.hypot(ox, oy)
         env, q = np.nonzero((dist - rad < range_max) & (rad > 0))
-        if len(env):
+        n_circ = len(env)
+        if n_circ:
             ox, oy, rad, dist = ox[env, q], oy[env, q], rad[env, q], dist[env, q]
             ac = np.arctan2(oy, ox)
             half = np.where(dist > rad, np.arcsin(np.clip(rad / np.maximum(dist, 1e-12), 0.0, 1.0)), math.pi)
+            envs.append(env)
+            los.append(ac - half)
+            widths.append(2 * half)
             ox32, oy32 = ox.astype(F32), oy.astype(F32)
             r2, d2 = (rad * rad).astype(F32), (dist * dist).astype(F32)
-
-            def circ_range(owner, c, s):
-                tt = ox32[owner] * c + oy32[owner] * s
-                disc = np.maximum(r2[owner] - (d2[owner] - tt * tt), F32(0.0))
-                return np.maximum(tt - np.sqrt(disc), F32(0.0))
-
-            emit(env, ac - half, 2 * half, circ_range)
-
-    if flats:
-        np.minimum.at(out, np.concatenate(flats), np.concatenate(ranges))
+    if envs:
+        # one expansion for all primitives: segment pairs come first (owners are sorted)
+        env = np.concatenate(envs)
+        lo, width = np.concatenate(los), np.concatenate(widths)
+        f = np.mod((lo - base[env]) / inc, n_beams)
+        k0 = np.ceil(f - 1e-9)
+        cnt = np.maximum(np.floor(f + width / inc + 1e-9) - k0 + 1, 0).astype(np.int64)
+        owner, off = _expand(cnt)
+        k = np.mod(k0.astype(np.int64), n_beams)[owner] + off
+        k -= n_beams * (k >= n_beams)  # k0 < n and cnt <= n + 1: one wrap at most
+        flat = env[owner] * n_beams + k
+        c, s = dir_c[flat], dir_s[flat]
+        t_seg = int(cnt[:n_seg].sum())
+        r = np.empty(len(flat), dtype=F32)
+        if n_seg:
+            o = owner[:t_seg]
+            den = nx[o] * c[:t_seg] + ny[o] * s[:t_seg]
+            r[:t_seg] = cc[o] / np.maximum(den, F32(1e-9))
+        if n_circ:
+            o = owner[t_seg:] - n_seg
+            tt = ox32[o] * c[t_seg:] + oy32[o] * s[t_seg:]
+            disc = np.maximum(r2[o] - (d2[o] - tt * tt), F32(0.0))
+            r[t_seg:] = np.maximum(tt - np.sqrt(disc), F32(0.0))
+        np.minimum.at(out, flat, r)
     out[out > range_max] = np.inf
     return out.reshape(n_env, n_beams)
 
@@ -588,18 +606,21 @@ class VecNavSim:
             "min_clearance": clearance, "scenario_seed": self.ep_seed.copy(),
         }
         done = terminated | timeout
-        info["final_obs"] = {k: v.copy() for k, v in obs.items()}
+        any_done = bool(done.any())
+        # copies only when a reset will overwrite the arrays (rows are only valid where done anyway)
+        cp = (lambda a: a.copy()) if any_done else (lambda a: a)
+        info["final_obs"] = {k: cp(v) for k, v in obs.items()}
         info["episode"] = {
-            "success": success.copy(), "collision": collision.copy(), "timeout": timeout.copy(),
-            "path_length": self.path_len.copy(), "shortest_path_length": self.shortest.copy(),
-            "energy_j": self.energy.copy(), "time_s": self.t.copy(), "frames": self.steps.astype(np.int64),
-            "contact_frames": self.contact.astype(np.int64), "min_ped_distance": self.min_ped.copy(),
-            "env_type": self.env_index.copy(), "seed": self.ep_seed.copy(),
+            "success": success, "collision": collision, "timeout": timeout,
+            "path_length": cp(self.path_len), "shortest_path_length": cp(self.shortest),
+            "energy_j": cp(self.energy), "time_s": cp(self.t), "frames": self.steps.astype(np.int64),
+            "contact_frames": self.contact.astype(np.int64), "min_ped_distance": cp(self.min_ped),
+            "env_type": cp(self.env_index), "seed": cp(self.ep_seed),
         }
         info["done"] = done
-        info["final_pose"] = self.pose.copy()  # where each robot was before an auto-reset moved it
-        info["final_peds"] = self.peds.pos.copy()
-        if done.any():
+        info["final_pose"] = cp(self.pose)  # where each robot was before an auto-reset moved it
+        info["final_peds"] = cp(self.peds.pos)
+        if any_done:
             idx = np.nonzero(done)[0]
             self._new_episodes(idx)
             lid_new = self._cast(idx)

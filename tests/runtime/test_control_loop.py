@@ -63,6 +63,9 @@ def test_zenoh_runtime_end_to_end(tmp_path, key_style):
     cfg.zenoh.key_style, cfg.zenoh.namespace, cfg.zenoh.domain_id = key_style, "robot1", 7
     cfg.can.channel = fresh_channel("e2e")
     cfg.control.status_period_s = 0.1
+    # deadline behaviour is tested with injected times (test_safety); here a loaded CI machine must not
+    # turn this functional test into a timing test
+    cfg.control.budget_ms = 1000.0
     nodes = FakeODrives(cfg.can.channel)
     sd = FakeSd()
     rt = ZenohRuntime(policy, cfg, sd=sd)
@@ -82,43 +85,61 @@ def test_zenoh_runtime_end_to_end(tmp_path, key_style):
         estop_pub = peer.publisher("estop", m.Bool)
         assert wait_until(lambda: "READY=1" in sd.sent)
 
-        def drive(n=10):
-            for _ in range(n):
-                odom_pub.put(odom_msg())
-                scan_pub.put(scan_msg())
+        feeding = threading.Event()
+        done = threading.Event()
+
+        def feeder():  # a 30 Hz sensor, while `feeding` is set
+            while not done.is_set():
+                if feeding.is_set():
+                    odom_pub.put(odom_msg())
+                    scan_pub.put(scan_msg())
                 time.sleep(1 / 30)
-                nodes.process()
 
+        feed_th = threading.Thread(target=feeder)
+        feed_th.start()
         expected = 0.4 / (2 * math.pi * 0.08)
-        assert wait_until(lambda: (goal_pub.put(goal_msg(5.0, 0.0)), drive(2), nodes.axes[0].input_vel)[2], 10.0)
-        assert nodes.axes[0].input_vel == pytest.approx(expected, rel=1e-6)
-        assert nodes.axes[1].input_vel == pytest.approx(-expected, rel=1e-6)
-        assert nodes.axes[0].state == od.AxisState.CLOSED_LOOP_CONTROL
-        assert wait_until(lambda: any(r.msg.twist.linear.x == pytest.approx(0.4) for r in got_cmd))
-        if key_style == "rmw_zenoh":
-            assert got_cmd[-1].attachment is not None and got_cmd[-1].key.startswith("7/robot1/cmd_vel/")
-        else:
-            assert got_cmd[-1].key == "robot1/cmd_vel"
+        try:
+            feeding.set()
+            goal_pub.put(goal_msg(5.0, 0.0))
+            assert wait_until(lambda: (nodes.process(), nodes.axes[0].input_vel)[1], 10.0)
+            assert nodes.axes[0].input_vel == pytest.approx(expected, rel=1e-6)
+            assert nodes.axes[1].input_vel == pytest.approx(-expected, rel=1e-6)
+            assert nodes.axes[0].state == od.AxisState.CLOSED_LOOP_CONTROL
+            assert wait_until(lambda: any(r.msg.twist.linear.x == pytest.approx(0.4) for r in got_cmd))
+            if key_style == "rmw_zenoh":
+                assert got_cmd[-1].attachment is not None and got_cmd[-1].key.startswith("7/robot1/cmd_vel/")
+            else:
+                assert got_cmd[-1].key == "robot1/cmd_vel"
 
-        # malformed payloads are counted and dropped; the loop keeps driving
-        scan_pub.put_bytes(b"\x00\x01\x00\x00not a laser scan")
-        odom_pub.put_bytes(b"\x07")
-        drive(5)
-        assert wait_until(lambda: got_status and got_status[-1]["rejected"].get("scan_decode", 0) >= 1)
-        st = got_status[-1]
-        assert st["rejected"].get("odom_decode", 0) >= 1
-        assert st["state"] == "driving" and st["last_action"]["v"] == pytest.approx(0.4)
-        assert st["latency"]["cycles"] > 0 and st["latency"]["p99_ms"] is not None
-        assert st["can"]["nodes"]["left"]["silent"]  # nobody sends heartbeats here: reported, not fatal
-        assert nodes.axes[0].input_vel == pytest.approx(expected, rel=1e-6)
+            # malformed payloads are counted and dropped; the loop keeps driving
+            # (own publishers: one zenoh publisher must not be used from two threads at once)
+            peer.publisher("scan", m.LaserScan).put_bytes(b"\x00\x01\x00\x00not a laser scan")
+            peer.publisher("odom", m.Odometry).put_bytes(b"\x07")
+            assert wait_until(
+                lambda: (
+                    got_status
+                    and got_status[-1]["rejected"].get("scan_decode", 0) >= 1
+                    and got_status[-1]["rejected"].get("odom_decode", 0) >= 1
+                    and got_status[-1]["state"] == "driving"
+                )
+            )
+            st = got_status[-1]
+            assert st["last_action"]["v"] == pytest.approx(0.4)
+            assert st["latency"]["cycles"] > 0 and st["latency"]["p99_ms"] is not None
+            assert st["can"]["nodes"]["left"]["silent"]  # nobody sends heartbeats here: reported, not fatal
+            nodes.process()
+            assert nodes.axes[0].input_vel == pytest.approx(expected, rel=1e-6)
 
-        # estop over Zenoh: Estop frames; released: re-armed
-        estop_pub.put(m.Bool(True))
-        assert wait_until(lambda: (nodes.process(), od.Cmd.ESTOP in nodes.cmds(0))[1])
-        estop_pub.put(m.Bool(False))
-        assert wait_until(lambda: (nodes.process(), od.Cmd.CLEAR_ERRORS in nodes.cmds(0))[1])
-        drive(3)
-        assert wait_until(lambda: (nodes.process(), nodes.axes[0].input_vel)[1])
+            # estop over Zenoh: Estop frames; released: re-armed and driving again
+            estop_pub.put(m.Bool(True))
+            assert wait_until(lambda: (nodes.process(), od.Cmd.ESTOP in nodes.cmds(0))[1])
+            estop_pub.put(m.Bool(False))
+            assert wait_until(lambda: (nodes.process(), od.Cmd.CLEAR_ERRORS in nodes.cmds(0))[1])
+            assert wait_until(lambda: (nodes.process(), nodes.axes[0].input_vel)[1])
+        finally:
+            feeding.clear()
+            done.set()
+            feed_th.join()
 
         # dead sensor: no more scans -> the watchdog thread (not a next scan) commands zero
         assert wait_until(lambda: (nodes.process(), nodes.axes[0].input_vel == 0.0)[1], 5.0)

@@ -223,12 +223,12 @@ def test_deadline_misses_stop_after_n_consecutive(tmp_path):
     r = make_rig(tmp_path)
     try:
         r.loop.on_goal(goal_msg(5.0, 0.0))
-        perf = r.loop.perf_clock
+        r.loop.perf_clock = lambda: 500.0  # frozen latency clock: each cycle's latency is exactly dt
 
         def late(dt=0.02):
             r.clock.t += 1 / 30
             r.loop.on_odom(odom_msg())
-            res = r.loop.on_scan(scan_msg(), perf_arrival=perf() - dt)  # arrived dt ago
+            res = r.loop.on_scan(scan_msg(), perf_arrival=500.0 - dt)  # arrived dt ago
             r.nodes.process()
             return res
 

@@ -554,6 +554,9 @@ class ZenohRuntime:
         extra = {f"{k}_decode": n for k, n in st["decode_failures"].items()}
         doc = self.loop.status(extra_rejected=extra)
         doc["handler_errors"] = len(self.transport.handler_errors)
+        doc["scans_superseded"] = getattr(
+            getattr(self, "_scan_sub", None), "superseded", 0
+        )  # arrived while a cycle ran: skipped, not queued
         self._status_pub.put(m.status_message(doc))
         self.status_published += 1
 
@@ -574,7 +577,9 @@ class ZenohRuntime:
             self._image_subs["depth"] = t.subscribe_latest(tp.depth_image, m.Image)
             if self.policy.meta.image.kind == "rgbd":
                 self._image_subs["color"] = t.subscribe_latest(tp.color_image, m.Image)
-        self._scan_sub = t.subscribe_latest(tp.scan, m.LaserScan)
+        # slot mode: newest scan only (like RingChannel(1)), but decoded and stamped on arrival, so the
+        # latency budget starts when the sample reached the process and every malformed scan is counted
+        self._scan_sub = t.subscribe_latest(tp.scan, m.LaserScan, latest="slot")
         if not loop.start():
             log.warning("CAN bus not available at start-up (%s); retrying in the background", self.motors.bus_error)
 
@@ -582,11 +587,11 @@ class ZenohRuntime:
         loop = self.loop
         while not self._stop.is_set():
             try:
-                rcv = self._scan_sub.recv()
-            except Exception:  # noqa: BLE001 - the channel closes when the session does
+                rcv = self._scan_sub.recv(timeout=0.2)
+            except Exception:  # noqa: BLE001 - SubscriptionClosed / zenoh error: the session is closing
                 break
             if rcv is None:
-                continue  # undecodable: counted by the transport, dropped
+                continue  # timeout (the watchdog thread handles a dead sensor)
             for kind, sub in self._image_subs.items():
                 img = sub.try_take()
                 if img is not None:

@@ -307,6 +307,12 @@ class DiffDriveMotors:
             if self._rearm_pending and not self.estopped and self.bus_ok:
                 log.info("axis errors cleared: re-arming")
                 self.arm()
+            elif self.cfg.rearm_idle_axes and self.armed and self._idle_axes():
+                if self.last_arm_t is None or self.clock() - self.last_arm_t >= self.cfg.rearm_idle_after_s:
+                    log.warning("axis %s reports IDLE while driving (rebooted?): re-arming", self._idle_axes())
+                    target = self.target
+                    self.arm()
+                    self.command(*target)
             now = self.clock()
             if self.armed and (self.last_send_t is None or now - self.last_send_t >= self.feed_period_s):
                 self.command(*self.target)
@@ -426,6 +432,20 @@ class DiffDriveMotors:
         self._odom_prev = pos
         self.odom.v, self.odom.omega = body_velocity(L.encoder_vel_rev_s or 0.0, R.encoder_vel_rev_s or 0.0, d)
         self.odom.t = now
+
+    def _idle_axes(self) -> list[str]:
+        """Axes whose latest (fresh) heartbeat says IDLE with no error."""
+        now = self.clock()
+        with self._rx_lock:
+            return [
+                n.name
+                for n in (self.left, self.right)
+                if n.axis_state == od.AxisState.IDLE
+                and not n.axis_error
+                and n.last_seen is not None
+                and now - n.last_seen <= self.cfg.heartbeat_timeout_s
+                and (self.last_arm_t is None or n.last_seen > self.last_arm_t)
+            ]
 
     # --- reporting -----------------------------------------------------------------------------------
     def wheel_odometry(self) -> WheelOdometry | None:

@@ -94,6 +94,10 @@ class CanConfig:
     reopen_backoff_max_s: float = 5.0
     #: Send Clear_Errors before re-arming after a bus reconnect (off: a latched ODrive error stays visible).
     clear_errors_on_reconnect: bool = False
+    #: Re-arm an axis that reports IDLE without an error while we drive (it rebooted, e.g. a brown-out);
+    #: at most once per rearm_idle_after_s.
+    rearm_idle_axes: bool = True
+    rearm_idle_after_s: float = 1.0
 
 
 @dataclass
@@ -191,6 +195,7 @@ class RuntimeConfig:
             ("can.heartbeat_timeout_s", c.heartbeat_timeout_s),
             ("can.reopen_backoff_s", c.reopen_backoff_s),
             ("can.reopen_backoff_max_s", c.reopen_backoff_max_s),
+            ("can.rearm_idle_after_s", c.rearm_idle_after_s),
             ("control.budget_ms", k.budget_ms),
             ("control.miss_limit", k.miss_limit),
             ("control.stale_periods", k.stale_periods),

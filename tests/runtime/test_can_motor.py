@@ -288,3 +288,29 @@ def test_threaded_rx_processes_heartbeats():
     finally:
         m.close()
         nodes.close()
+
+
+def test_rebooted_idle_axis_is_rearmed(rig):
+    motors, nodes, clock = rig
+    motors.start()
+    motors.command(0.3, 0.0)
+    nodes.process()
+    nodes.send_heartbeat(0)  # CLOSED_LOOP: fine
+    clock.t += 0.01
+    motors.feed()
+    nodes.process()
+    nodes.axes[0].log.clear()
+    nodes.axes[0].state = od.AxisState.IDLE  # the ODrive rebooted: IDLE, no error
+    clock.t += 1.0
+    nodes.send_heartbeat(0)
+    motors.feed()
+    nodes.process()
+    assert nodes.cmds(0)[:3] == [od.Cmd.SET_CONTROLLER_MODE, od.Cmd.SET_INPUT_VEL, od.Cmd.SET_AXIS_STATE]
+    assert nodes.axes[0].state == od.AxisState.CLOSED_LOOP_CONTROL
+    assert nodes.axes[0].input_vel == pytest.approx(wheel_speeds(0.3, 0.0, motors.drive)[0], rel=1e-6)
+    # a heartbeat from before the re-arm does not trigger another one
+    nodes.axes[0].log.clear()
+    clock.t += 0.01
+    motors.feed()
+    nodes.process()
+    assert od.Cmd.SET_AXIS_STATE not in nodes.cmds(0)

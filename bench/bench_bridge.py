@@ -111,7 +111,19 @@ def bench_compare(policy: str, backend: str, env_types: list[str], episodes: int
         wb = time.perf_counter() - w0
         label = Path(policy).stem
         a, b = summarise(fast, label, t, seed), summarise(recs, label, t, seed)
-        rows.append({"env_type": t, "episodes": episodes, "fast": a, backend: b,
+        # the same scenario, successful in both: energy and time compare like with like
+        by_seed = {r.seed: r for r in recs}
+        both = [(f, by_seed[f.seed]) for f in fast if f.success and f.seed in by_seed and by_seed[f.seed].success]
+        agree = sum(f.success == by_seed[f.seed].success for f in fast if f.seed in by_seed)
+        paired = {
+            "episodes_successful_in_both": len(both),
+            "outcome_agreement": agree / max(len(fast), 1),
+            "energy_j": [float(np.mean([f.energy_j for f, _ in both])) if both else None,
+                         float(np.mean([g.energy_j for _, g in both])) if both else None],
+            "time_s": [float(np.mean([f.time_s for f, _ in both])) if both else None,
+                       float(np.mean([g.time_s for _, g in both])) if both else None],
+        }
+        rows.append({"env_type": t, "episodes": episodes, "fast": a, backend: b, "paired_fast_vs_backend": paired,
                      "wall_s": {"fast": wf, backend: wb},
                      "sr_diff_points": 100 * (b["success_rate"] - a["success_rate"])})
         print(json.dumps(rows[-1]), flush=True)

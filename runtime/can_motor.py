@@ -126,6 +126,7 @@ class DiffDriveMotors:
         self.bus: can.BusABC | None = None
         self._rx_thread: threading.Thread | None = None
         self._rx_stop = threading.Event()
+        self._rx_error: BaseException | None = None
         self._lock = threading.RLock()  # sends come from the control thread and the watchdog thread
         self._rx_lock = threading.Lock()  # node states / odometry, written by the rx thread
         self._log_lock = threading.Lock()  # the candump writer sees both directions
@@ -176,6 +177,7 @@ class DiffDriveMotors:
                 return False
             self.bus_ok = True
             self.bus_error = None
+            self._rx_error = None
             self._backoff = self.cfg.reopen_backoff_s
             self._next_reopen = None
             if self.threaded_rx:
@@ -245,10 +247,16 @@ class DiffDriveMotors:
         """Clock time of the next reopen attempt while the bus is down."""
         return None if self.bus_ok else self._next_reopen
 
-    def _on_bus_error(self, exc: BaseException) -> None:
-        with self._lock:
-            if self.bus_ok:
-                self._bus_failed(f"{type(exc).__name__}: {_one_line(exc)}")
+    def _on_bus_error(self, exc: BaseException, bus: can.BusABC | None = None) -> None:
+        # Called from the rx thread: never take the send lock here (close() joins this thread while
+        # holding it). Record the error; the next command()/feed() marks the bus down.
+        if bus is None or bus is self.bus:
+            self._rx_error = exc
+
+    def _take_rx_error(self) -> None:
+        exc, self._rx_error = self._rx_error, None
+        if exc is not None and self.bus_ok:
+            self._bus_failed(f"receive failed: {type(exc).__name__}: {_one_line(exc)}")
 
     def _maybe_reopen(self) -> None:
         if self.bus_ok or self._next_reopen is None or self.clock() < self._next_reopen:
@@ -284,6 +292,7 @@ class DiffDriveMotors:
         """Send the body velocity as Set_Input_Vel to both axes now. False if nothing could be sent."""
         left, right = wheel_speeds(v, omega, self.drive)
         with self._lock:
+            self._take_rx_error()
             self.target, self.target_rev_s = (float(v), float(omega)), (left, right)
             if not self.armed:
                 return False
@@ -301,6 +310,7 @@ class DiffDriveMotors:
         """Periodic duty (watchdog thread / sim step): reopen a failed bus, re-arm after a cleared error,
         re-send the last command if older than the feed period, poll encoders, drain rx when unthreaded."""
         with self._lock:
+            self._take_rx_error()
             self._maybe_reopen()
             if not self.threaded_rx:
                 self.poll()
@@ -355,7 +365,8 @@ class DiffDriveMotors:
             try:
                 msg = self.bus.recv(0.0)
             except BUS_ERRORS as e:
-                self._on_bus_error(e)
+                if self.bus_ok:
+                    self._bus_failed(f"receive failed: {type(e).__name__}: {_one_line(e)}")
                 break
             if msg is None:
                 break
@@ -371,7 +382,7 @@ class DiffDriveMotors:
                 msg = bus.recv(0.05)
             except BUS_ERRORS as e:
                 if not stop.is_set():
-                    self._on_bus_error(e)
+                    self._on_bus_error(e, bus)
                 return
             if msg is not None and not stop.is_set():
                 self.on_frame(msg)

@@ -314,3 +314,27 @@ def test_rebooted_idle_axis_is_rearmed(rig):
     motors.feed()
     nodes.process()
     assert od.Cmd.SET_AXIS_STATE not in nodes.cmds(0)
+
+
+def test_receive_error_in_rx_thread_marks_bus_down_and_reopens():
+    ch = fresh_channel()
+    nodes = FakeODrives(ch)
+    clock = Clock()
+    m = DiffDriveMotors(DriveConfig(), CanConfig(channel=ch), clock=clock, threaded_rx=True)
+    try:
+        m.start()
+        bus = m.bus
+        bus.shutdown()  # the rx thread's recv now raises
+        deadline = time.monotonic() + 5.0
+        while m._rx_thread.is_alive() and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert not m._rx_thread.is_alive()
+        assert not m.command(0.1, 0.0) and not m.bus_ok and "receive failed" in m.bus_error
+        clock.t = m.next_reopen_t
+        m.feed()
+        assert m.bus_ok and m.bus is not bus and m._rx_thread.is_alive()
+        nodes.process()
+        assert od.Cmd.SET_AXIS_STATE in nodes.cmds(0)
+    finally:
+        m.close()
+        nodes.close()

@@ -95,3 +95,26 @@ def test_depth_image():
     assert np.all((depth > 0) & (depth <= 1))
     # bottom rows see the floor close by, the row at the horizon sees a wall (or nothing) further away
     assert np.all(depth[:, -1].mean(axis=1) < depth[:, 64].mean(axis=1))
+
+
+def test_depth_camera_geometry():
+    import math
+
+    from hdlrm.sim_bridge.fastsim import CAMERA_HEIGHT, CAMERA_HFOV, render_camera
+
+    spec = ImageSpec(kind="depth")
+    segs = np.array([[[3.0, -5.0, 3.0, 5.0]]])  # a wall 3 m ahead, 1 m high
+    circles = np.zeros((1, 0, 3))
+    img = render_camera(np.array([0.0]), np.array([0.0]), np.array([0.0]), segs, circles,
+                        np.array([[1.0]]), np.array([[0]]), spec)[0, 0]
+    f = 64 / math.tan(CAMERA_HFOV / 2)
+    tan_r = (64 - np.arange(128) - 0.5) / f
+    col = 64  # just right of the optical axis: z-depth of a plane is 3 m in every column
+    assert np.allclose(img[:, 10], img[:, 118])  # symmetric
+    h_at_wall = CAMERA_HEIGHT + 3.0 * tan_r
+    wall_rows = (h_at_wall >= 0) & (h_at_wall <= 1.0)
+    assert np.allclose(img[wall_rows, col], 0.3, atol=1e-6)
+    assert np.all(img[h_at_wall > 1.0, col] == 1.0)  # over the wall: nothing within range
+    floor = tan_r < 0
+    z_floor = CAMERA_HEIGHT / -tan_r[floor & ~wall_rows]
+    assert np.allclose(img[floor & ~wall_rows, col], np.minimum(z_floor, 10.0) / 10.0, atol=1e-6)

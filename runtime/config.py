@@ -32,8 +32,9 @@ class ZenohConfig:
     config_file: str = ""
     #: Endpoints to connect to (a zenohd router or the bridge), e.g. ["tcp/127.0.0.1:7447"].
     connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
-    #: Endpoints to listen on (peers connect here); empty = none.
-    listen: list[str] = field(default_factory=list)
+    #: Endpoints to listen on; the default is an ephemeral loopback port, because Zenoh >= 1.9 peers behind a
+    #: router exchange data only over direct links, so a peer that listens nowhere receives nothing. [] = none.
+    listen: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:0"])
     #: "bridge" (zenoh-bridge-ros2dds keys) or "rmw_zenoh" (<domain>/<topic>/<type>/<hash> + attachment).
     key_style: str = "bridge"
     #: Optional namespace prefixed to every topic ("robot1" -> robot1/scan).

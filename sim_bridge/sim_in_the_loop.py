@@ -97,7 +97,9 @@ class SimInTheLoop:
             raise RuntimeError(f"runtime could not open CAN bus {cfg.can.interface}:{cfg.can.channel}")
         return self.bridge
 
-    def run_episode(self, sc: Scenario) -> EpisodeRecord:
+    def run_episode(self, sc: Scenario, on_frame: Callable[[Any, ControlLoop], None] | None = None) -> EpisodeRecord:
+        """One episode to success, collision or timeout. ``on_frame(frame, loop)`` runs after each cycle
+        (tests use it to inject estop and other inputs at a given sim time)."""
         if self.bridge is None:
             bridge = self._setup(sc)
         else:
@@ -126,6 +128,8 @@ class SimInTheLoop:
                 if rgb is not None:
                     loop.on_image(rgb.encode(), "color", t)
             loop.on_scan(scan_message(frame, sc, period).encode(), t)
+            if on_frame is not None:
+                on_frame(frame, loop)
         # episode over: the runtime loses its goal and commands zero before the next world is built
         loop.clear_goal()
         if bridge.last_frame is not None:

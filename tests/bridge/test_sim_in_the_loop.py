@@ -68,3 +68,29 @@ def test_shipped_policy_reaches_the_goal_in_an_easy_scenario():
     with SimInTheLoop(SHIPPED) as sil:
         recs = [sil.run_episode(easy_scenario(s)) for s in (11, 12)]
     assert any(r.success for r in recs), recs
+
+
+def test_estop_over_the_full_path_stops_the_robot_and_release_resumes(tmp_path):
+    from hdlrm.runtime import messages as m
+    from hdlrm.runtime.odrive import AxisError
+
+    model = build_greedy(tmp_path / "greedy.onnx")
+    sc = easy_scenario()
+    seen = {}
+
+    def inject(frame, loop):
+        t = frame.t
+        if t >= 1.0 and "engaged" not in seen:
+            seen["engaged"] = t
+            loop.on_estop(m.Bool(True).encode(), t)
+        elif t >= 2.5 and "during" not in seen:
+            axes = sil.bridge.axes
+            seen["during"] = (abs(frame.state.v), [bool(a.error & AxisError.ESTOP_REQUESTED) for a in axes],
+                              [a.armed for a in axes])
+            loop.on_estop(m.Bool(False).encode(), t)
+
+    with SimInTheLoop(model, lidar_noise=False) as sil:
+        rec = sil.run_episode(sc, on_frame=inject)
+    v, estop_bits, armed = seen["during"]
+    assert v < 0.02 and all(estop_bits) and not any(armed)  # Estop frames reached both ODrives
+    assert rec.success, rec  # released: Clear_Errors, re-armed, and on to the goal

@@ -209,7 +209,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         bridge = BridgeSim(sc, bus, camera=camera)
         pub = ZenohSensorPublisher(transport, TopicsConfig(), camera=camera is not None)
         print(f"hdlrm-sim: {args.env_type} seed {sc.seed}; Zenoh listen {listen} connect {args.connect or []}; "
-              f"CAN {args.can_interface}:{args.can_channel}; waiting for hdlrm-runtime to arm the axes", flush=True)
+              f"CAN {args.can_interface}:{args.can_channel}"
+              + ("" if args.no_wait else "; waiting for hdlrm-runtime to arm the axes"), flush=True)
         records = serve(bridge, pub, args.env_type, args.seed, args.episodes, args.rate, not args.no_wait)
     except (KeyboardInterrupt, _Stop):
         print("hdlrm-sim: stopped", file=sys.stderr)

@@ -209,7 +209,9 @@ class BridgeSim:
         self.world.load(scenario)
         for a, wheel in zip(self.axes, (self.world.left, self.world.right), strict=True):
             a.wheel = wheel
-            a.update(self.t, 0.0)  # the new wheel joints start without a command: re-apply this axis' one
+            # the robot starts the new episode at rest: no setpoint (or ramp) carried over from the last one
+            a.input_vel = a.setpoint = 0.0
+            a.update(self.t, 0.0)  # the new wheel joints start without a command: apply this axis' state
         self._start(scenario)
 
     @property

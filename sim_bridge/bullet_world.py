@@ -218,6 +218,7 @@ class BulletWorld:
         self.contact_steps = 0
         self.max_contact_force = 0.0
         self._wheel_load: dict[int, float] = {}
+        self._wheel_vel = (0.0, 0.0)
 
         floor_vis = -1
         if self.camera_spec is not None:  # TinyRenderer draws visual shapes only: give the floor one
@@ -398,6 +399,7 @@ class BulletWorld:
         (_, vl, _, tl), (_, vr, _, tr) = pb.getJointStates(
             self.robot, [self.left.joint, self.right.joint], physicsClientId=cid
         )
+        self._wheel_vel = (vl, vr)
         self._power_buf.append(
             (tl if self.left.powered else 0.0, vl, tr if self.right.powered else 0.0, vr)
         )
@@ -425,17 +427,19 @@ class BulletWorld:
     def _apply_rolling_resistance(self) -> None:
         """Rolling resistance C_rr N r on each wheel, against its spin, N = its ground contact force of the
         last step (external forces last one step in pybullet, so this is applied before every step)."""
+        if not self._wheel_load:
+            return
         cid = self.cid
-        _, orn = pb.getBasePositionAndOrientation(self.robot, physicsClientId=cid)
-        axle = np.array(pb.getMatrixFromQuaternion(orn)).reshape(3, 3)[:, 1]  # wheel joint axis (+y), world
+        _, (qx, qy, qz, qw) = pb.getBasePositionAndOrientation(self.robot, physicsClientId=cid)
+        # the wheel joint axis = the base's y axis in the world (second column of the rotation matrix)
+        axle = (2 * (qx * qy - qw * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz + qw * qx))
         k = self.robot_spec.rolling_resistance * self.geometry.wheel_radius
-        for w in (self.left, self.right):
+        for w, vel in ((self.left, self._wheel_vel[0]), (self.right, self._wheel_vel[1])):
             n = self._wheel_load.get(w.joint, 0.0)
-            if n <= 0.0:
-                continue
-            _, vel, _, _ = pb.getJointState(self.robot, w.joint, physicsClientId=cid)
-            tau = -k * n * math.tanh(vel / 0.05)  # smooth sign: no chatter at standstill
-            pb.applyExternalTorque(self.robot, w.joint, (tau * axle).tolist(), pb.WORLD_FRAME, physicsClientId=cid)
+            if n > 0.0:
+                tau = -k * n * math.tanh(vel / 0.05)  # smooth sign: no chatter at standstill
+                pb.applyExternalTorque(self.robot, w.joint, (tau * axle[0], tau * axle[1], tau * axle[2]),
+                                       pb.WORLD_FRAME, physicsClientId=cid)
 
     def _robot_touches(self) -> bool:
         pts = pb.getContactPoints(bodyA=self.robot, physicsClientId=self.cid)

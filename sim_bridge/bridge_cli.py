@@ -56,6 +56,9 @@ def _parser() -> argparse.ArgumentParser:
     a("--can-interface", default="zenoh", help="zenoh (default), socketcan, ... (python-can interface)")
     a("--can-channel", default="hdlrm0", help="CAN channel (default hdlrm0, the runtime's default)")
     a("--camera", choices=("depth", "rgbd"), help="also render and publish the camera")
+    a("--camera-hz", type=float, default=10.0, help="camera frame rate (default 10)")
+    a("--sensor-hz", type=float, default=30.0, help="LiDAR and odometry rate (default 30)")
+    a("--physics-hz", type=float, default=240.0, help="physics step rate (default 240)")
     a("--rate", type=float, default=1.0, help="sim seconds per wall second (default 1 = real time)")
     a("--no-wait", action="store_true", help="start the first episode without waiting for armed axes")
     a("--json", type=Path, help="write the hdlrm-eval JSON records of the episodes here")
@@ -185,6 +188,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.episodes < 0 or args.rate < 0:
         print("hdlrm-sim: --episodes and --rate must be >= 0", file=sys.stderr)
         return 2
+    if not (0 < args.sensor_hz <= args.physics_hz) or args.camera_hz <= 0:
+        print("hdlrm-sim: need 0 < --sensor-hz <= --physics-hz and --camera-hz > 0", file=sys.stderr)
+        return 2
     listen = args.listen or ([] if args.connect else [DEFAULT_LISTEN])
     if args.write_runtime_config:
         connect = (args.listen or [DEFAULT_LISTEN])[0]
@@ -206,7 +212,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         bus = open_can(args.can_interface, args.can_channel, transport)
         sc = make_scenario(args.env_type, episode_seed("eval", args.seed, 0))
-        bridge = BridgeSim(sc, bus, camera=camera)
+        bridge = BridgeSim(sc, bus, camera=camera, camera_hz=args.camera_hz, sensor_hz=args.sensor_hz,
+                           physics_hz=args.physics_hz)
         pub = ZenohSensorPublisher(transport, TopicsConfig(), camera=camera is not None)
         print(f"hdlrm-sim: {args.env_type} seed {sc.seed}; Zenoh listen {listen} connect {args.connect or []}; "
               f"CAN {args.can_interface}:{args.can_channel}"

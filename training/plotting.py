@@ -38,7 +38,9 @@ def plot_run(run_dir: str | Path, out_png: str | Path | None = None, title: str 
     for ax, data, keys, name in panels:
         for k in keys:
             if k in data and "step" in data:
-                ax.plot(data["step"], data[k], label=k)
+                ax.plot(data["step"], data[k], "o-" if data is ev else "-", ms=3, label=k)
+        if data is ev and "ep_success" in prog:
+            ax.plot(prog["step"], prog["ep_success"], "--", color="gray", label="training episodes (eps-greedy)")
         ax.set_title(name)
         ax.set_xlabel("env steps")
         ax.grid(alpha=0.3)

@@ -31,7 +31,6 @@ def run_fast(policy: NavPolicy, env_type: str, episodes: int, seed: int = 0, n_e
     if episodes < 1:
         raise ValueError("episodes must be >= 1")
     n = min(n_envs, episodes)
-    cfg = default_config(env_type)
     kw: dict = {}
     actions: list[tuple[float, float]] = [(0.0, 0.0)]
     if isinstance(policy, OnnxNavPolicy):
@@ -81,7 +80,6 @@ def run_fast(policy: NavPolicy, env_type: str, episodes: int, seed: int = 0, n_e
                 if progress is not None:
                     progress.update(1)
             start_trace(i)
-    del cfg
     out = {s: {"scenario": t["scenario"], "xy": np.array(t["xy"]), "peds": t["peds"]} for s, t in traces.items()}
     return [records[s] for s in sorted(records)], out
 

@@ -334,7 +334,11 @@ class VecNavSim:
         self.reset_time_s = 0.0  # wall time spent generating scenarios (benchmarks report it apart)
         self._rng = np.random.default_rng(seed)
         self._last_lidar = np.full((n, lid.beams), np.inf, dtype=F32)
-        self._zero_stats(np.ones(n, bool))
+        # per-episode accumulators
+        self.t, self.path_len, self.energy = np.zeros(n), np.zeros(n), np.zeros(n)
+        self.contact, self.steps = np.zeros(n), np.zeros(n)
+        self.min_ped = np.full(n, np.inf)
+        self.prev_phi = np.zeros(n)  # geodesic distance to the goal at the previous step
         self.time_limit = np.zeros(n)
         self.shortest = np.zeros(n)
         self.goal_tol = np.zeros(n)
@@ -344,18 +348,10 @@ class VecNavSim:
 
     # --- state management -----------------------------------------------------------------------------
     def _zero_stats(self, mask: np.ndarray) -> None:
-        for name in ("t", "path_len", "energy", "contact", "steps"):
-            arr = getattr(self, name, None)
-            if arr is None:
-                arr = np.zeros(self.n_envs)
-                setattr(self, name, arr)
+        """Start the per-episode accumulators of the envs in ``mask``."""
+        for arr in (self.t, self.path_len, self.energy, self.contact, self.steps):
             arr[mask] = 0.0
-        mpd = getattr(self, "min_ped", None)
-        if mpd is None:
-            self.min_ped = np.full(self.n_envs, np.inf)
         self.min_ped[mask] = np.inf
-        if not hasattr(self, "prev_phi"):
-            self.prev_phi = np.zeros(self.n_envs)
 
     def _pad(self, arr: np.ndarray, m: int, fill: np.ndarray) -> np.ndarray:
         if arr.shape[1] >= m:

@@ -139,6 +139,9 @@ class PedestrianBatch:
              robot_vel: np.ndarray | None = None, robot_radius: float = 0.2) -> None:
         """Advance every pedestrian by dt. walls (N, M, 4), cylinders (N, K, 3) padded far away.
 
+        robot_xy (N, 2) makes the robot a repelling disc of robot_radius; robot_vel is accepted for API
+        symmetry and unused (the circular social-force specification depends on positions only).
+
         x and y are handled as separate arrays: reductions over a trailing axis of length 2 are slow.
         """
         if self.p == 0:

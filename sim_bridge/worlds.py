@@ -401,7 +401,7 @@ def _layout_structured(rng, cfg: WorldConfig):
     cw = _u(rng, cfg.corridor_width)
     yc = h / 2 + rng.uniform(-0.15, 0.15) * h
     y_lo, y_hi = yc - cw / 2, yc + cw / 2
-    for side, y_wall, y_far in ((0, y_hi, h), (1, y_lo, 0.0)):
+    for y_wall, y_far in ((y_hi, h), (y_lo, 0.0)):
         n = _i(rng, cfg.rooms_per_side)
         cuts = np.sort(rng.uniform(0.15, 0.85, n - 1)) * w if n > 1 else np.zeros(0)
         xs = np.concatenate([[0.0], cuts, [w]])
@@ -417,7 +417,6 @@ def _layout_structured(rng, cfg: WorldConfig):
         walls += _wall_with_gaps(0.0, y_wall, w, y_wall, gaps)
         for x in cuts:
             walls.append((float(x), y_wall, float(x), y_far))
-        del side
     # furniture inside rooms only (away from the corridor)
     for _ in range(_i(rng, cfg.n_boxes)):
         hx, hy = _u(rng, cfg.box_half), _u(rng, cfg.box_half)
@@ -655,8 +654,6 @@ def _place(rng, cfg: WorldConfig, env_type: str, seed: int, walls, boxes, cyls, 
         break
     else:
         return None
-    to_goal = np.hypot(start_xy[1] - goal_xy[1], start_xy[0] - goal_xy[0])
-    del to_goal
     yaw = float(rng.uniform(-math.pi, math.pi))
     time_limit = max(cfg.time_limit_min_s, cfg.time_limit_factor * shortest / robot.v_max)
     ped_pts_mask = clear > 0.45

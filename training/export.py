@@ -229,16 +229,29 @@ def export_policy(
 def export_int8(
     float_model: Path, cfg: HDLRMConfig, out: Path, obs: dict[str, np.ndarray], provenance: dict[str, Any]
 ) -> Parity:
-    """Static QDQ int8 quantization calibrated on recorded observations; returns agreement with float."""
-    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+    """Static QDQ int8 quantization of the convolutions, calibrated on recorded observations.
+
+    Only Conv nodes are quantized: measured on the shipped policy, quantizing every layer (MinMax or
+    percentile calibration) kept the float argmax on only 50-66 % of recorded observations -- the Q-value
+    gaps between neighbouring (v, omega) commands are smaller than the int8 error of the dense layers --
+    while convolutions alone kept about 93 %. The agreement is measured and reported, never assumed.
+    """
+    from onnxruntime.quantization import (
+        CalibrationDataReader,
+        CalibrationMethod,
+        QuantFormat,
+        QuantType,
+        quantize_static,
+    )
 
     model = onnx.load(str(float_model))
     names = [i.name for i in model.graph.input]
+    exclude = [n.name for n in model.graph.node if n.op_type != "Conv"]
 
     class Reader(CalibrationDataReader):
         def __init__(self) -> None:
             n = len(obs[INPUT_SCAN])
-            self.it = iter([{k: obs[k][i : i + 32] for k in names} for i in range(0, min(n, 512), 32)])
+            self.it = iter([{k: obs[k][i : i + 50] for k in names} for i in range(0, n, 50)])
 
         def get_next(self) -> dict[str, np.ndarray] | None:
             return next(self.it, None)
@@ -253,12 +266,21 @@ def export_int8(
             Reader(),
             quant_format=QuantFormat.QDQ,
             per_channel=True,
-            activation_type=QuantType.QInt8,
+            activation_type=QuantType.QUInt8,
             weight_type=QuantType.QInt8,
+            calibrate_method=CalibrationMethod.MinMax,
+            nodes_to_exclude=exclude,
         )
         qbytes = dst.read_bytes()
     parity = compare(ort_q(float_model.read_bytes(), obs, names), ort_q(qbytes, obs, names))
-    prov = dict(provenance, int8={"argmax_agreement_vs_float": parity.argmax_agree, "max_abs_dq": parity.max_abs_dq})
+    prov = dict(
+        provenance,
+        int8={
+            "argmax_agreement_vs_float": parity.argmax_agree,
+            "max_abs_dq": parity.max_abs_dq,
+            "quantized_ops": ["Conv"],
+        },
+    )
     final, _ = attach_metadata(qbytes, lambda d: build_metadata(cfg, d, prov, "-int8"))
     out.write_bytes(final)
     return parity

@@ -21,16 +21,21 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from typing import Any
 
 import can
 
 from . import odrive as od
 from .config import CanConfig, DriveConfig
+from .errors import describe, one_line
 
 log = logging.getLogger("hdlrm.runtime.can")
 
 BUS_ERRORS = (can.CanError, OSError, ValueError)  # ValueError: python-can on a closed/invalid socket
+# bus error text as status and logs carry it
+_one_line = partial(one_line, limit=200)
+_describe = partial(describe, limit=200)
 
 
 # --- kinematics ----------------------------------------------------------------------------------------
@@ -256,7 +261,7 @@ class DiffDriveMotors:
     def _take_rx_error(self) -> None:
         exc, self._rx_error = self._rx_error, None
         if exc is not None and self.bus_ok:
-            self._bus_failed(f"receive failed: {type(exc).__name__}: {_one_line(exc)}")
+            self._bus_failed(f"receive failed: {_describe(exc)}")
 
     def _maybe_reopen(self) -> None:
         if self.bus_ok or self._next_reopen is None or self.clock() < self._next_reopen:
@@ -279,7 +284,7 @@ class DiffDriveMotors:
             try:
                 self.bus.send(f, timeout=self.cfg.send_timeout_s)
             except BUS_ERRORS as e:
-                self._bus_failed(f"send failed: {type(e).__name__}: {_one_line(e)}")
+                self._bus_failed(f"send failed: {_describe(e)}")
                 return False
             self.frames_sent += 1
             if self._log is not None:
@@ -366,7 +371,7 @@ class DiffDriveMotors:
                 msg = self.bus.recv(0.0)
             except BUS_ERRORS as e:
                 if self.bus_ok:
-                    self._bus_failed(f"receive failed: {type(e).__name__}: {_one_line(e)}")
+                    self._bus_failed(f"receive failed: {_describe(e)}")
                 break
             if msg is None:
                 break
@@ -502,7 +507,3 @@ class DiffDriveMotors:
                 "target_rev_s": list(self.target_rev_s),
                 "nodes": {n.name: n.as_dict(now, to) for n in (self.left, self.right)},
             }
-
-
-def _one_line(e: object) -> str:
-    return " ".join(str(e).split())[:200]

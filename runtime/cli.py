@@ -16,6 +16,7 @@ from importlib.metadata import entry_points
 from typing import Any
 
 from .config import ConfigError, RuntimeConfig, load_config
+from .errors import one_line
 from .policy import OnnxPolicy, PolicyLoadError
 
 SIM_GROUP = "hdlrm.sim_backends"
@@ -135,12 +136,12 @@ def run_robot(policy: OnnxPolicy, cfg: RuntimeConfig) -> int:
     try:
         rt = ZenohRuntime(policy, cfg)
     except Exception as e:  # noqa: BLE001 - e.g. a zenoh config file that does not parse
-        print(f"hdlrm-runtime: error: {' '.join(str(e).split())}", file=sys.stderr)
+        print(f"hdlrm-runtime: error: {one_line(e)}", file=sys.stderr)
         return 1
     try:
         rt.run(stop)
     except Exception as e:  # noqa: BLE001 - rt.run already stopped the robot in its finally
-        print(f"hdlrm-runtime: error: {' '.join(str(e).split())}", file=sys.stderr)
+        print(f"hdlrm-runtime: error: {one_line(e)}", file=sys.stderr)
         return 1
     return 0
 

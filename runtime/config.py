@@ -16,6 +16,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .errors import one_line
+
 try:  # Python 3.11+
     import tomllib
 except ModuleNotFoundError:  # pragma: no cover - 3.10
@@ -301,7 +303,7 @@ def load_config(path: str | Path | None) -> RuntimeConfig:
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{p}: invalid TOML: {' '.join(str(e).split())}") from None
+        raise ConfigError(f"{p}: invalid TOML: {one_line(e)}") from None
     try:
         return config_from_dict(data)
     except ConfigError as e:

@@ -8,11 +8,13 @@ CLI can print it and exit before any motor frame is sent.
 from __future__ import annotations
 
 import math
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
 
+from .errors import one_line
 from .model_meta import (
     INPUT_IMAGE,
     INPUT_SCAN,
@@ -29,9 +31,8 @@ class PolicyLoadError(RuntimeError):
     """The model cannot be used. ``str(e)`` is one line naming the file and the problem."""
 
 
-def _one_line(text: object, limit: int = 240) -> str:
-    s = " ".join(str(text).split())
-    return s if len(s) <= limit else s[: limit - 3] + "..."
+# ORT / protobuf messages can be pages long; their start names the problem
+_one_line = partial(one_line, limit=240)
 
 
 def session_options(intra_op_threads: int = 1) -> ort.SessionOptions:

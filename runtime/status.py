@@ -1,4 +1,4 @@
-"""Latency statistics and the status document published on ``hdlrm/status`` (std_msgs/String JSON)."""
+"""Latency statistics for the status document on ``hdlrm/status`` (the document itself: ControlLoop.status)."""
 
 from __future__ import annotations
 
@@ -12,16 +12,14 @@ class LatencyStats:
     def __init__(self, budget_s: float, window: int = 1024):
         self.budget_s = budget_s
         self._ring = np.zeros(window, dtype=np.float64)
-        self._n = 0
-        self.count = 0
+        self.count = 0  # lifetime cycles; also the ring's write position
         self.max_s = 0.0
         self.misses = 0
         self.consecutive_misses = 0
 
     def add(self, latency_s: float) -> bool:
         """Record one cycle; returns True if it missed the budget."""
-        self._ring[self._n % len(self._ring)] = latency_s
-        self._n += 1
+        self._ring[self.count % len(self._ring)] = latency_s
         self.count += 1
         self.max_s = max(self.max_s, latency_s)
         miss = latency_s > self.budget_s
@@ -33,7 +31,7 @@ class LatencyStats:
         return miss
 
     def recent(self) -> np.ndarray:
-        return self._ring[: min(self._n, len(self._ring))]
+        return self._ring[: min(self.count, len(self._ring))]
 
     def summary(self) -> dict[str, float | int | None]:
         r = self.recent()

@@ -25,6 +25,7 @@ import numpy as np
 
 from . import messages as m
 from .config import RuntimeConfig, control_period
+from .errors import describe
 from .observation import ScanBinner, ScanHistory, build_state, clean_ranges, normalise_scan
 from .policy import OnnxPolicy, action_limits
 from .safety import CollisionGuard, SafetyMonitor, StopReason, apply_stops, is_stale
@@ -589,19 +590,21 @@ class ZenohRuntime:
             try:
                 rcv = self._scan_sub.recv(timeout=0.2)
             except Exception:  # noqa: BLE001 - SubscriptionClosed / zenoh error: the session is closing
+                if not self._stop.is_set():  # not closing: the watchdog's stale-scan stop takes over
+                    log.exception("scan subscription failed: no more control cycles")
                 break
             if rcv is None:
                 continue  # timeout (the watchdog thread handles a dead sensor)
-            for kind, sub in self._image_subs.items():
-                img = sub.try_take()
-                if img is not None:
-                    loop.on_image(img.msg, kind, img.arrival_ns / 1e9)
-            arrival = rcv.arrival_ns / 1e9
             try:
+                for kind, sub in self._image_subs.items():
+                    img = sub.try_take()
+                    if img is not None:
+                        loop.on_image(img.msg, kind, img.arrival_ns / 1e9)
+                arrival = rcv.arrival_ns / 1e9
                 loop.on_scan(rcv.msg, arrival, perf_arrival=arrival)
             except Exception as e:  # noqa: BLE001 - never let one bad cycle kill the loop; stop and report
                 log.exception("control cycle failed")
-                loop.reject("scan", f"cycle error: {type(e).__name__}: {e}")
+                loop.reject("scan", f"cycle error: {describe(e)}")
                 loop.motors.command(0.0, 0.0)
 
     def _watchdog_thread(self) -> None:

@@ -156,3 +156,72 @@ def test_zenoh_runtime_end_to_end(tmp_path, key_style):
         assert nodes.axes[n].input_vel == 0.0 and nodes.axes[n].state == od.AxisState.IDLE
     assert sd.sent[-1] == "STOPPING=1"
     nodes.close()
+
+
+class _ScriptedScanSub:
+    """Stands in for the scan subscription: hands out the given items, then raises ``end``."""
+
+    superseded = 0
+
+    def __init__(self, items, end: BaseException, on_end=None):
+        self.items, self.end, self.on_end = list(items), end, on_end
+
+    def recv(self, timeout=None):
+        if self.items:
+            return self.items.pop(0)
+        if self.on_end is not None:
+            self.on_end()
+        raise self.end
+
+
+class _Rcv:
+    def __init__(self, msg):
+        self.msg, self.arrival_ns, self.attachment = msg, time.monotonic_ns(), None
+
+
+def test_scan_thread_survives_failing_cycles_and_stops_the_robot(tmp_path, caplog):
+    """An exception in image intake or in a cycle is reported in one line and commands zero; the thread goes
+    on with the next scan. A subscription that fails while not closing is logged, not silent."""
+    policy = OnnxPolicy(write_policy(tmp_path / "p.onnx"))
+    cfg = RuntimeConfig()
+    cfg.can.channel = fresh_channel("scanth")
+    nodes = FakeODrives(cfg.can.channel)
+    from hdlrm.runtime.can_motor import DiffDriveMotors
+
+    motors = DiffDriveMotors(cfg.drive, cfg.can, threaded_rx=False)
+    rt = ZenohRuntime(policy, cfg, sd=FakeSd(), motors=motors)
+    try:
+        assert motors.start() and motors.command(0.4, 0.0)
+        nodes.process()
+        assert nodes.axes[0].input_vel != 0.0
+
+        class BadImageSub:
+            def try_take(self):
+                raise RuntimeError("image decode exploded\nwith a second line")
+
+        rt._image_subs = {"depth": BadImageSub()}
+        seen = []
+
+        def on_scan(msg, t=None, *, perf_arrival=None):
+            seen.append(msg)
+
+        rt.loop.on_scan = on_scan  # type: ignore[method-assign]
+        rt._scan_sub = _ScriptedScanSub([_Rcv("s1")], RuntimeError("zenoh went away"))
+        with caplog.at_level("ERROR", logger="hdlrm.runtime"):
+            rt._scan_thread()  # returns: the subscription failed
+        assert rt.loop.rejected["scan"] == 1 and seen == []
+        assert rt.loop.last_rejection == "scan: cycle error: RuntimeError: image decode exploded with a second line"
+        nodes.process()
+        assert nodes.axes[0].input_vel == 0.0 and nodes.axes[1].input_vel == 0.0
+        assert any("scan subscription failed" in r.getMessage() for r in caplog.records)
+
+        # a good image intake and a good scan after a failing one still run; closing is not an error
+        rt._image_subs = {}
+        caplog.clear()
+        rt._scan_sub = _ScriptedScanSub([_Rcv("s2"), _Rcv("s3")], RuntimeError("closed"), on_end=rt._stop.set)
+        rt._scan_thread()
+        assert seen == ["s2", "s3"]
+        assert not any("scan subscription failed" in r.getMessage() for r in caplog.records)
+    finally:
+        motors.close()
+        nodes.close()

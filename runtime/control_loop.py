@@ -109,6 +109,8 @@ class ControlLoop:
         self.stale_s = cfg.control.stale_periods * self.period_s
         self.use_wheel_odom = cfg.odometry.source == "wheels"
         s = cfg.safety
+        # estop_mode "odrive": the axes are held by repeated Estop frames, not by zero Set_Input_Vel
+        self.estop_by_odrive = s.estop_mode == "odrive"
         self.guard = CollisionGuard(s.clearance_m, s.cone_half_angle_deg, s.lidar_yaw_rad, s.unseen_is_blocked)
         self.v_max, self.w_max = action_limits(self.meta)
         self.history = ScanHistory(self.meta.scan)
@@ -230,7 +232,7 @@ class ControlLoop:
             elif not b.data and self.estop_active:
                 log.warning("estop released")
                 self.estop_active = False
-                if self.cfg.safety.estop_mode == "odrive":
+                if self.estop_by_odrive:
                     self.motors.clear_estop()
                     self._last_estop_frames = None
         return True
@@ -280,7 +282,7 @@ class ControlLoop:
                     reason = StopReason.NO_SCAN if self.last_scan_t is None else StopReason.STALE_SCAN
                     self._stop_now(reason, now)
                     self._zero_sent_for_stale = True
-            if self.estop_active and self.cfg.safety.estop_mode == "odrive":
+            if self.estop_active and self.estop_by_odrive:
                 if self._last_estop_frames is None or now - self._last_estop_frames >= self.cfg.safety.estop_repeat_s:
                     self.motors.estop()
                     self._last_estop_frames = now
@@ -293,7 +295,7 @@ class ControlLoop:
 
     def _stop_now(self, reason: str, now: float) -> None:
         """Immediate zero outside a scan cycle (estop, dead sensor)."""
-        if self.estop_active and self.cfg.safety.estop_mode == "odrive":
+        if self.estop_active and self.estop_by_odrive:
             self.motors.estop()
             self._last_estop_frames = now
         else:
@@ -391,13 +393,13 @@ class ControlLoop:
         if not reasons and stack is not None and odom is not None and self.goal is not None:
             st = build_state(odom.x, odom.y, odom.yaw, *self.goal, odom.v, odom.omega, self.meta.state)
             action, v_pol, w_pol = self.policy.act(stack, st, image)
-            v_pol = float(np.clip(v_pol, -self.v_max, self.v_max))
-            w_pol = float(np.clip(w_pol, -self.w_max, self.w_max))
+            v_pol = min(max(v_pol, -self.v_max), self.v_max)  # scalars: min/max, np.clip costs ~5 us each
+            w_pol = min(max(w_pol, -self.w_max), self.w_max)
             scan, cleaned = scan_info
             if self.guard.blocked(cleaned, scan.angle_min, scan.angle_increment, v_pol):
                 reasons.append(StopReason.COLLISION_GUARD)
         v, w = apply_stops(v_pol, w_pol, reasons)
-        if self.estop_active and self.cfg.safety.estop_mode == "odrive":
+        if self.estop_active and self.estop_by_odrive:
             sent = True  # axes are held by Estop frames (tick repeats them); no Set_Input_Vel
         else:
             sent = self.motors.command(v, w)
@@ -535,6 +537,7 @@ class ZenohRuntime:
         self._status_pub: Any = None
         self._odom_pub: Any = None
         self._image_subs: dict[str, Any] = {}
+        self._scan_sub: Any = None
         self._last_status = -math.inf
         self._last_sd = -math.inf
         self.status_published = 0
@@ -555,9 +558,8 @@ class ZenohRuntime:
         extra = {f"{k}_decode": n for k, n in st["decode_failures"].items()}
         doc = self.loop.status(extra_rejected=extra)
         doc["handler_errors"] = len(self.transport.handler_errors)
-        doc["scans_superseded"] = getattr(
-            getattr(self, "_scan_sub", None), "superseded", 0
-        )  # arrived while a cycle ran: skipped, not queued
+        # scans that arrived while a cycle ran: skipped, not queued
+        doc["scans_superseded"] = 0 if self._scan_sub is None else self._scan_sub.superseded
         self._status_pub.put(m.status_message(doc))
         self.status_published += 1
 

@@ -41,6 +41,11 @@ _describe = partial(describe, limit=200)
 # --- kinematics ----------------------------------------------------------------------------------------
 
 
+def metres_per_motor_rev(drive: DriveConfig) -> float:
+    """Wheel travel for one motor revolution (wheel circumference / gear ratio)."""
+    return 2.0 * math.pi * drive.wheel_radius_m / drive.gear_ratio
+
+
 def wheel_speeds(v: float, omega: float, drive: DriveConfig) -> tuple[float, float]:
     """Body (v m/s, omega rad/s) -> motor (left, right) rev/s, direction signs and gear ratio applied.
 
@@ -48,7 +53,7 @@ def wheel_speeds(v: float, omega: float, drive: DriveConfig) -> tuple[float, flo
     path's curvature (turning radius) and only slows the robot down.
     """
     half = 0.5 * drive.track_width_m
-    k = drive.gear_ratio / (2.0 * math.pi * drive.wheel_radius_m)  # m/s at the wheel -> motor rev/s
+    k = 1.0 / metres_per_motor_rev(drive)  # m/s at the wheel -> motor rev/s
     left = (v - omega * half) * k
     right = (v + omega * half) * k
     peak = max(abs(left), abs(right))
@@ -60,7 +65,7 @@ def wheel_speeds(v: float, omega: float, drive: DriveConfig) -> tuple[float, flo
 
 def body_velocity(left_motor_rev_s: float, right_motor_rev_s: float, drive: DriveConfig) -> tuple[float, float]:
     """Inverse of :func:`wheel_speeds` (without the clamp): motor rev/s -> (v, omega)."""
-    k = 2.0 * math.pi * drive.wheel_radius_m / drive.gear_ratio
+    k = metres_per_motor_rev(drive)
     vl = drive.left.sign * left_motor_rev_s * k
     vr = drive.right.sign * right_motor_rev_s * k
     return 0.5 * (vl + vr), (vr - vl) / drive.track_width_m
@@ -83,11 +88,14 @@ class NodeState:
     malformed: int = 0
     error_since: float | None = None
 
+    def silent(self, now: float, timeout: float) -> bool:
+        """No heartbeat yet, or none for longer than ``timeout``."""
+        return self.last_seen is None or now - self.last_seen > timeout
+
     def as_dict(self, now: float, timeout: float) -> dict[str, Any]:
-        silent = self.last_seen is None or now - self.last_seen > timeout
         return {
             "node_id": self.node_id,
-            "silent": silent,
+            "silent": self.silent(now, timeout),
             "last_seen_age_s": None if self.last_seen is None else round(now - self.last_seen, 3),
             "axis_state": None if self.axis_state is None else od.Heartbeat(0, self.axis_state).state_name(),
             "axis_error": od.error_names(self.axis_error),
@@ -322,9 +330,9 @@ class DiffDriveMotors:
             if self._rearm_pending and not self.estopped and self.bus_ok:
                 log.info("axis errors cleared: re-arming")
                 self.arm()
-            elif self.cfg.rearm_idle_axes and self.armed and self._idle_axes():
+            elif self.cfg.rearm_idle_axes and self.armed and (idle := self._idle_axes()):
                 if self.last_arm_t is None or self.clock() - self.last_arm_t >= self.cfg.rearm_idle_after_s:
-                    log.warning("axis %s reports IDLE while driving (rebooted?): re-arming", self._idle_axes())
+                    log.warning("axis %s reports IDLE while driving (rebooted?): re-arming", idle)
                     target = self.target
                     self.arm()
                     self.command(*target)
@@ -436,7 +444,7 @@ class DiffDriveMotors:
         if L.encoder_pos_rev is None or R.encoder_pos_rev is None:
             return
         d = self.drive
-        k = 2.0 * math.pi * d.wheel_radius_m / d.gear_ratio  # motor rev -> metres at the wheel
+        k = metres_per_motor_rev(d)
         pos = (d.left.sign * L.encoder_pos_rev * k, d.right.sign * R.encoder_pos_rev * k)
         if self._odom_prev is not None:
             dl, dr = pos[0] - self._odom_prev[0], pos[1] - self._odom_prev[1]
@@ -483,11 +491,7 @@ class DiffDriveMotors:
 
     def silent_nodes(self) -> list[str]:
         now = self.clock()
-        return [
-            n.name
-            for n in (self.left, self.right)
-            if n.last_seen is None or now - n.last_seen > self.cfg.heartbeat_timeout_s
-        ]
+        return [n.name for n in (self.left, self.right) if n.silent(now, self.cfg.heartbeat_timeout_s)]
 
     def health(self) -> dict[str, Any]:
         with self._rx_lock:

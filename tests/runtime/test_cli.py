@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import select
 import signal
 import socket
 import subprocess
@@ -95,6 +96,19 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _read_until(proc: subprocess.Popen, marker: bytes, timeout: float) -> bytes:
+    """stderr of ``proc`` up to and including ``marker`` (or all of it, if it exits or times out first)."""
+    buf, end, fd = b"", time.monotonic() + timeout, proc.stderr.fileno()
+    while marker not in buf and time.monotonic() < end:
+        ready, _, _ = select.select([fd], [], [], 0.1)
+        if ready:
+            chunk = os.read(fd, 4096)
+            if not chunk:  # exited
+                break
+            buf += chunk
+    return buf
+
+
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_signal_zero_velocity_then_idle_then_exit(tmp_path, sig):
     model = write_policy(tmp_path / "p.onnx")
@@ -102,15 +116,16 @@ def test_signal_zero_velocity_then_idle_then_exit(tmp_path, sig):
     cfgf.write_text(f'[zenoh]\nconnect = []\nlisten = ["tcp/127.0.0.1:{_free_port()}"]\n')
     log = tmp_path / "can.log"
     cmd = [sys.executable, "-m", "hdlrm.runtime.cli", "--model", str(model), "--config", str(cfgf)]
-    cmd += ["--can-interface", "virtual", "--can-channel", f"sig{int(sig)}", "--can-log", str(log)]
+    cmd += ["--can-interface", "virtual", "--can-channel", f"sig{int(sig)}", "--can-log", str(log), "-v"]
     proc = subprocess.Popen(
         cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env={**os.environ, "NOTIFY_SOCKET": ""}
     )
     try:
-        end = time.monotonic() + 30
-        while time.monotonic() < end and (not log.exists() or log.stat().st_size < 100):
-            time.sleep(0.05)
-        assert log.exists(), proc.stderr.read().decode() if proc.poll() is not None else "no CAN log"
+        # "runtime ready" is logged once the axes are armed and both threads run. (Waiting for the CAN log
+        # to grow instead waits for its write buffer to fill: ~5 s of watchdog feeds.)
+        err = _read_until(proc, b"runtime ready", timeout=30)
+        assert b"runtime ready" in err, err.decode(errors="replace")
+        assert log.exists(), "no CAN log"
         time.sleep(0.2)  # a few watchdog feeds
         proc.send_signal(sig)
         rc = proc.wait(timeout=20)

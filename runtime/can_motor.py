@@ -36,6 +36,9 @@ BUS_ERRORS = (can.CanError, OSError, ValueError)  # ValueError: python-can on a 
 # bus error text as status and logs carry it
 _one_line = partial(one_line, limit=200)
 _describe = partial(describe, limit=200)
+#: The candump log is flushed at least this often, so a crash or kill -9 loses at most this much of it
+#: (unflushed, its 8 KiB write buffer holds ~5 s of watchdog feeds: the seconds before a fault).
+LOG_FLUSH_PERIOD_S = 0.5
 
 
 # --- kinematics ----------------------------------------------------------------------------------------
@@ -136,6 +139,7 @@ class DiffDriveMotors:
         self._bus_factory = bus_factory or self._default_bus
         self._log_path = log_file if log_file is not None else (can_cfg.log_file or None)
         self._log: can.io.CanutilsLogWriter | None = None
+        self._log_flushed_t = -math.inf
         self.bus: can.BusABC | None = None
         self._rx_thread: threading.Thread | None = None
         self._rx_stop = threading.Event()
@@ -321,7 +325,8 @@ class DiffDriveMotors:
 
     def feed(self) -> None:
         """Periodic duty (watchdog thread / sim step): reopen a failed bus, re-arm after a cleared error,
-        re-send the last command if older than the feed period, poll encoders, drain rx when unthreaded."""
+        re-send the last command if older than the feed period, poll encoders, drain rx when unthreaded,
+        flush the candump log every LOG_FLUSH_PERIOD_S."""
         with self._lock:
             self._take_rx_error()
             self._maybe_reopen()
@@ -341,6 +346,10 @@ class DiffDriveMotors:
                 self.command(*self.target)
             if self.cfg.poll_encoders and self.bus_ok:
                 self._send_all([od.encode_encoder_estimates_request(n.node_id) for n in (self.left, self.right)])
+            if self._log is not None and now - self._log_flushed_t >= LOG_FLUSH_PERIOD_S:
+                self._log_flushed_t = now
+                with self._log_lock:
+                    self._log.file.flush()
 
     def estop(self) -> bool:
         """ODrive Estop to both axes (they disarm with ESTOP_REQUESTED until Clear_Errors)."""

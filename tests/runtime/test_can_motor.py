@@ -10,7 +10,7 @@ import pytest
 from helpers.odrive_node import FakeODrives, fresh_channel
 
 from hdlrm.runtime import odrive as od
-from hdlrm.runtime.can_motor import DiffDriveMotors, body_velocity, wheel_speeds
+from hdlrm.runtime.can_motor import LOG_FLUSH_PERIOD_S, DiffDriveMotors, body_velocity, wheel_speeds
 from hdlrm.runtime.config import CanConfig, DriveConfig
 
 
@@ -271,6 +271,32 @@ def test_can_log_records_both_directions(tmp_path):
     assert ids[:3] == [0x00B, 0x00D, 0x007]  # sent
     assert 0x001 in ids  # received heartbeat of node 0
     assert bytes(frames[0].data).hex() == "0200000001000000"
+
+
+def test_can_log_is_flushed_while_running(tmp_path):
+    """The candump log reaches the disk during the run (a crash must not take its last seconds with it)."""
+    ch = fresh_channel()
+    nodes = FakeODrives(ch)
+    path = tmp_path / "can.log"
+    clock = [100.0]
+    m = DiffDriveMotors(
+        DriveConfig(), CanConfig(channel=ch), threaded_rx=False, log_file=str(path), clock=lambda: clock[0]
+    )
+    try:
+        m.start()
+        m.feed()
+        n0 = len(path.read_text().splitlines())
+        assert n0 >= 6  # the arming frames, on disk before close()
+        m.command(0.1, 0.0)
+        clock[0] += 0.1  # < LOG_FLUSH_PERIOD_S: stays buffered
+        m.feed()
+        clock[0] += LOG_FLUSH_PERIOD_S
+        m.feed()
+        frames = list(can.CanutilsLogReader(str(path)))
+        assert len(frames) > n0 and frames[-1].arbitration_id in (0x00D, 0x02D)  # Set_Input_Vel, unclosed
+    finally:
+        m.close()
+        nodes.close()
 
 
 def test_threaded_rx_processes_heartbeats():

@@ -1,11 +1,14 @@
 """Gymnasium API over the fast simulator: ``hdlrm/Nav-v0`` (one env) and a same-step-autoreset vector env.
 
-Gymnasium 1.x no longer loads the ``gymnasium.envs`` entry-point group by itself, so import this module
-(or use the module-qualified id) before ``make``::
+Gymnasium 1.x (checked: 1.4) never reads the ``gymnasium.envs`` entry-point group, so a bare
+``gym.make("hdlrm/Nav-v0")`` raises ``NamespaceNotFound`` until this module is imported. Either use the
+module-qualified id, which makes gymnasium import it::
 
     import gymnasium as gym
     env = gym.make("hdlrm.sim_bridge.gym_env:hdlrm/Nav-v0", env_type="dynamic")
     venv = gym.make_vec("hdlrm.sim_bridge.gym_env:hdlrm/Nav-v0", num_envs=16, env_type="all")
+
+or import it first (``import hdlrm.sim_bridge.gym_env``), after which ``gym.make("hdlrm/Nav-v0", ...)`` works.
 
 Observations are a Dict of ``scan`` (history, beams) and ``state`` (5,) float32 (+ ``image`` when an
 ImageSpec is given), exactly the ONNX policy inputs; actions index the (v, omega) table.
@@ -112,7 +115,7 @@ class NavVectorEnv(VectorEnv):
 
 
 def register_envs() -> None:
-    """Register ``hdlrm/Nav-v0`` (entry point of the ``gymnasium.envs`` group); safe to call twice."""
+    """Register ``hdlrm/Nav-v0``; runs when this module is imported, safe to call again."""
     if ENV_ID not in gym.registry:
         gym.register(id=ENV_ID, entry_point=NavEnv, vector_entry_point=NavVectorEnv, disable_env_checker=True)
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import warnings
 
 import gymnasium as gym
@@ -44,3 +46,23 @@ def test_make_vec():
     assert venv.observation_space.contains(obs)
     obs, r, term, trunc, info = venv.step(venv.action_space.sample())
     assert r.shape == (3,) and "final_obs" in info
+
+
+def test_documented_make_recipes_in_a_fresh_interpreter():
+    """What docs/worlds.md says: the module-qualified id works with no prior import; the bare id works only
+    after importing hdlrm.sim_bridge.gym_env (gymnasium 1.x does not load the gymnasium.envs entry points)."""
+    code = (
+        "import gymnasium as gym\n"
+        "try:\n"
+        "    gym.make('hdlrm/Nav-v0')\n"
+        "    print('bare-ok')\n"
+        "except gym.error.NamespaceNotFound:\n"
+        "    print('bare-needs-import')\n"
+        "env = gym.make('hdlrm.sim_bridge.gym_env:hdlrm/Nav-v0', env_type='hall')\n"
+        "env.reset(seed=0)\n"
+        "print('qualified-ok', type(env.unwrapped).__name__)\n"
+        "print('bare-after-import', type(gym.make('hdlrm/Nav-v0', env_type='maze').unwrapped).__name__)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split("\n")[:3] == ["bare-needs-import", "qualified-ok NavEnv", "bare-after-import NavEnv"]

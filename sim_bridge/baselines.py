@@ -159,11 +159,16 @@ class DWAPolicy:
         x = np.where(small, v[..., None] * t, v[..., None] / wsafe * np.sin(th))
         y = np.where(small, 0.0, v[..., None] / wsafe * (1 - np.cos(th)))
         px, py, valid = _scan_points(raw_obs, keep_every=4)  # (N, B)
-        dx = x[..., None] - px[:, None, None, :]
+        # nearest scan point to any point of each arc, on squared distances: the (N, S, T, B) array is the
+        # cost of DWA, so it is built in place, invalid points add +inf, and one sqrt is taken after the min
+        # (sqrt is monotonic: the same numbers as the min of the distances)
+        d2 = x[..., None] - px[:, None, None, :]
+        d2 *= d2
         dy = y[..., None] - py[:, None, None, :]
-        d = np.sqrt(dx * dx + dy * dy)
-        d = np.where(valid[:, None, None, :], d, np.inf).min(axis=(2, 3)) - rb.radius  # (N, S)
-        # also the current position (turning in place near a wall)
+        dy *= dy
+        d2 += dy
+        d2 += np.where(valid, 0.0, np.inf)[:, None, None, :]
+        d = np.sqrt(d2.min(axis=(2, 3))) - rb.radius  # (N, S) clearance along each arc
         dist, bearing = _goal_in_robot(raw_obs)
         gx, gy = dist * np.cos(bearing), dist * np.sin(bearing)
         ex, ey, eth = x[..., -1], y[..., -1], th[..., -1]

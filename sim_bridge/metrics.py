@@ -47,6 +47,7 @@ class EpisodeRecord:
 
     @classmethod
     def from_mapping(cls, d: Mapping[str, Any]) -> EpisodeRecord:
+        """From a dict (e.g. :meth:`to_dict` output read back from JSON); extra keys are ignored."""
         if isinstance(d, EpisodeRecord):
             return d
         kw = {}
@@ -57,9 +58,18 @@ class EpisodeRecord:
         r = cls(**kw)
         r.success, r.collision, r.timeout = bool(r.success), bool(r.collision), bool(r.timeout)
         r.frames, r.contact_frames, r.seed = int(r.frames), int(r.contact_frames), int(r.seed)
+        if r.min_ped_distance is None:  # to_dict's JSON form of inf (no pedestrians)
+            r.min_ped_distance = math.inf
         for k in ("path_length", "shortest_path_length", "energy_j", "time_s", "min_ped_distance"):
             setattr(r, k, float(getattr(r, k)))
         return r
+
+    @classmethod
+    def from_attrs(cls, obj: Any, **override: Any) -> EpisodeRecord:
+        """From any object carrying these fields as attributes (e.g. the pybullet bridge's EpisodeResult),
+        with the same conversions as :meth:`from_mapping`; ``override`` sets fields the object lacks."""
+        d = {f.name: getattr(obj, f.name) for f in fields(cls) if hasattr(obj, f.name)}
+        return cls.from_mapping({**d, **override})
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -63,6 +64,25 @@ def test_summarise():
     assert s["spl"] == pytest.approx(0.8 / 3)
     assert s["energy_j"] == pytest.approx(20.0) and s["time_to_goal_s"] == pytest.approx(8.0)
     assert EpisodeRecord.from_mapping(recs[1].to_dict()) == recs[1]
+
+
+def test_record_round_trips_and_from_attrs():
+    no_peds = _rec(min_ped_distance=math.inf)
+    d = json.loads(json.dumps(no_peds.to_dict()))  # as a JSON reader sees it: inf -> null
+    assert d["min_ped_distance"] is None and EpisodeRecord.from_mapping(d) == no_peds
+
+    class Result:  # shaped like the pybullet bridge's EpisodeResult: the fields plus extras
+        def __init__(self, **kw):
+            self.__dict__.update(kw)
+
+    src = {**_rec().to_dict(), "physical_contact": True, "extra": {}}
+    src.update(success=1, frames=80.0, seed=np.int64(1))
+    r = EpisodeRecord.from_attrs(Result(**src))
+    assert r == _rec() and type(r.success) is bool and type(r.frames) is int and type(r.seed) is int
+    del src["env_type"]
+    assert EpisodeRecord.from_attrs(Result(**src), env_type="hall").env_type == "hall"
+    with pytest.raises(ValueError, match="lacks field 'env_type'"):
+        EpisodeRecord.from_attrs(Result(**src))
 
 
 def test_eval_cli_json(tmp_path, capsys):

@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .baselines import BASELINES, NavPolicy, OnnxNavPolicy, make_policy
+from ..runtime.errors import one_line
+from .baselines import NavPolicy, OnnxNavPolicy, make_policy
 from .fastsim import VecNavSim, episode_seed
 from .metrics import EpisodeRecord, format_table, min_ped_distance, summarise
 from .worlds import ENV_TYPES, Scenario, default_config
@@ -71,12 +72,7 @@ def run_fast(policy: NavPolicy, env_type: str, episodes: int, seed: int = 0, n_e
         for i in np.nonzero(info["done"])[0]:
             s = int(ep["seed"][i])
             if first <= s <= last and s not in records:
-                records[s] = EpisodeRecord(
-                    env_type=env_type, seed=s, success=bool(ep["success"][i]), collision=bool(ep["collision"][i]),
-                    timeout=bool(ep["timeout"][i]), path_length=float(ep["path_length"][i]),
-                    shortest_path_length=float(ep["shortest_path_length"][i]), energy_j=float(ep["energy_j"][i]),
-                    time_s=float(ep["time_s"][i]), frames=int(ep["frames"][i]),
-                    contact_frames=int(ep["contact_frames"][i]), min_ped_distance=float(ep["min_ped_distance"][i]))
+                records[s] = EpisodeRecord.from_mapping({**{k: a[i] for k, a in ep.items()}, "env_type": env_type})
                 if progress is not None:
                     progress.update(1)
             start_trace(i)
@@ -167,15 +163,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.episodes < 1:
         print("hdlrm-eval: --episodes must be >= 1", file=sys.stderr)
         return 2
-    if args.policy not in BASELINES and not args.policy.endswith(".onnx"):
-        print(f"hdlrm-eval: unknown policy '{args.policy}' (dwa, apf, greedy or a .onnx file)", file=sys.stderr)
-        return 2
     types = list(ENV_TYPES) if args.env_type == "all" else [args.env_type]
     try:
         robot = default_config(types[0]).robot
         policy = make_policy(args.policy, robot)
-    except Exception as e:  # model load errors are one line already
-        print(f"hdlrm-eval: {e}", file=sys.stderr)
+    except Exception as e:  # noqa: BLE001 - unknown policy name, unusable model: one line, exit 2
+        print(f"hdlrm-eval: {one_line(e)}", file=sys.stderr)
         return 2
     from tqdm import tqdm
 

@@ -45,3 +45,9 @@ def test_bad_model_is_one_line_error(tmp_path, capsys):
     assert eval_main(["--policy", str(bad), "--episodes", "1", "--no-progress"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("hdlrm-eval:") and "\n" not in err and np.char.find(err, "bad.onnx") >= 0
+
+
+def test_unknown_policy_is_one_line_error(capsys):
+    assert eval_main(["--policy", "nope", "--episodes", "1", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err == "hdlrm-eval: unknown policy 'nope' (dwa, apf, greedy or a .onnx file)\n"

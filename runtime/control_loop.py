@@ -557,7 +557,7 @@ class ZenohRuntime:
         st = self.transport.stats.snapshot()
         extra = {f"{k}_decode": n for k, n in st["decode_failures"].items()}
         doc = self.loop.status(extra_rejected=extra)
-        doc["handler_errors"] = len(self.transport.handler_errors)
+        doc["handler_errors"] = self.transport.handler_error_count
         # scans that arrived while a cycle ran: skipped, not queued
         doc["scans_superseded"] = 0 if self._scan_sub is None else self._scan_sub.superseded
         self._status_pub.put(m.status_message(doc))

@@ -10,14 +10,17 @@ Receiving never raises on bad data: a payload that does not decode is counted in
 from __future__ import annotations
 
 import json
+import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
 import zenoh
 
+from .errors import describe
 from .keys import (
     Attachment,
     AttachmentError,
@@ -31,6 +34,11 @@ from .keys import (
 from .messages import Message, MessageDecodeError
 
 M = TypeVar("M", bound=Message)
+log = logging.getLogger("hdlrm.runtime.transport")
+
+#: How many handler error texts are kept (the count is kept in full): a handler that fails on every sample
+#: at 30 Hz must not grow the process.
+HANDLER_ERRORS_KEPT = 16
 
 #: Default listener: an ephemeral port on loopback. Since Zenoh 1.9 peers only exchange data over direct
 #: links (a clique; routers no longer broker between peers), so a peer that listens nowhere gets no data
@@ -198,7 +206,7 @@ class Subscription(Generic[M]):
             try:
                 self._handler(rcv)
             except Exception as e:  # noqa: BLE001 - a handler bug must not silently kill the zenoh thread
-                self._t.handler_errors.append(f"{self.topic}: {type(e).__name__}: {e}")
+                self._t._handler_failed(self.topic, e)
 
     def try_take(self) -> Received[M] | None:
         """The newest sample not yet taken (decoded), or None. Not for callback mode."""
@@ -297,11 +305,25 @@ class ZenohTransport:
         self._session: zenoh.Session | None = None
         self._entities: list[Subscription[Any] | TypedPublisher[Any]] = []
         self.stats = TransportStats()
-        self.handler_errors: list[str] = []
+        #: the latest HANDLER_ERRORS_KEPT handler failures, "topic: Type: message" (one line each)
+        self.handler_errors: deque[str] = deque(maxlen=HANDLER_ERRORS_KEPT)
+        self.handler_error_count = 0
+        self._error_lock = threading.Lock()
+        self._failed_topics: set[str] = set()
         self.node_name = node_name
         self.announce = (key_style == "rmw_zenoh") if announce is None else announce
         self._node_token: Any = None
         self._next_entity_id = 1
+
+    def _handler_failed(self, topic: str, e: Exception) -> None:
+        # called on zenoh threads; the first failure of a topic is logged with its traceback
+        with self._error_lock:
+            self.handler_error_count += 1
+            first = topic not in self._failed_topics
+            self._failed_topics.add(topic)
+            self.handler_errors.append(f"{topic}: {describe(e)}")
+        if first:
+            log.error("handler for '%s' failed (further failures are counted in status)", topic, exc_info=e)
 
     # --- lifecycle -------------------------------------------------------------------------------
     def open(self) -> ZenohTransport:

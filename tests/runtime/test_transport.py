@@ -218,6 +218,22 @@ def test_handler_exception_is_recorded_not_fatal() -> None:
         assert a.handler_errors and "boom" in a.handler_errors[0]
 
 
+def test_handler_errors_are_bounded_one_line_and_logged_once_per_topic(caplog) -> None:
+    """A handler failing on every sample (30 Hz for hours) must not grow the process or flood the log."""
+    from hdlrm.runtime.transport import HANDLER_ERRORS_KEPT
+
+    t = ZenohTransport()  # never opened: the bookkeeping needs no session
+    with caplog.at_level("ERROR", logger="hdlrm.runtime.transport"):
+        for i in range(3 * HANDLER_ERRORS_KEPT):
+            t._handler_failed("odom", RuntimeError(f"boom {i}\nsecond line"))
+        t._handler_failed("goal", KeyError("x"))
+    assert t.handler_error_count == 3 * HANDLER_ERRORS_KEPT + 1
+    assert len(t.handler_errors) == HANDLER_ERRORS_KEPT
+    assert t.handler_errors[-2] == f"odom: RuntimeError: boom {3 * HANDLER_ERRORS_KEPT - 1} second line"
+    assert t.handler_errors[-1] == "goal: KeyError: 'x'"
+    assert [r.getMessage().split("'")[1] for r in caplog.records] == ["odom", "goal"]
+
+
 def test_publish_scan_tool_reaches_a_subscriber() -> None:
     """tools/publish_scan.py (the script docs/wire-format.md tells users to run) feeds a subscriber."""
     import importlib.util

@@ -23,6 +23,7 @@ from typing import Any, ClassVar, TypeVar
 import numpy as np
 
 from .cdr import CdrReader, CdrWriter
+from .errors import one_line
 
 M = TypeVar("M", bound="Message")
 
@@ -77,7 +78,7 @@ class Message:
         except MessageDecodeError:
             raise
         except Exception as e:  # noqa: BLE001 - contract: garbage in -> exactly one exception type out
-            raise MessageDecodeError(f"bad {cls.ROS_TYPE} payload: {e}") from None
+            raise MessageDecodeError(f"bad {cls.ROS_TYPE} payload: {one_line(e)}") from None
 
     def __eq__(self, other: object) -> bool:
         if type(other) is not type(self):

@@ -19,7 +19,7 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Protocol, TypeVar
 
 import numpy as np
 
@@ -76,7 +76,10 @@ class _Odom:
     t: float
 
 
-def _as(msg: Any, cls: type) -> Any:
+M = TypeVar("M", bound=m.Message)
+
+
+def _as(msg: Any, cls: type[M]) -> M:
     """Decode CDR bytes into cls; decoded messages pass through. Raises MessageDecodeError."""
     if isinstance(msg, cls):
         return msg
@@ -181,11 +184,16 @@ class ControlLoop:
             self.rejected[topic] = self.rejected.get(topic, 0) + n
             self.last_rejection = f"{topic}: {why}"
 
-    def on_odom(self, msg: m.Odometry | bytes, t: float | None = None) -> bool:
+    def _decode(self, msg: Any, cls: type[M], topic: str) -> M | None:
+        """The message, or None after counting a rejection on ``topic``."""
         try:
-            o = _as(msg, m.Odometry)
+            return _as(msg, cls)
         except m.MessageDecodeError as e:
-            self.reject("odom", str(e))
+            self.reject(topic, str(e))
+            return None
+
+    def on_odom(self, msg: m.Odometry | bytes, t: float | None = None) -> bool:
+        if (o := self._decode(msg, m.Odometry, "odom")) is None:
             return False
         p, tw = o.pose.pose, o.twist.twist
         vals = (p.position.x, p.position.y, tw.linear.x, tw.angular.z, p.orientation.w, p.orientation.z)
@@ -198,10 +206,7 @@ class ControlLoop:
         return True
 
     def on_goal(self, msg: m.PoseStamped | bytes, t: float | None = None) -> bool:
-        try:
-            g = _as(msg, m.PoseStamped)
-        except m.MessageDecodeError as e:
-            self.reject("goal", str(e))
+        if (g := self._decode(msg, m.PoseStamped, "goal")) is None:
             return False
         x, y = g.pose.position.x, g.pose.position.y
         if not (math.isfinite(x) and math.isfinite(y)):
@@ -218,10 +223,7 @@ class ControlLoop:
             self.goal, self.goal_reached = None, False
 
     def on_estop(self, msg: m.Bool | bytes, t: float | None = None) -> bool:
-        try:
-            b = _as(msg, m.Bool)
-        except m.MessageDecodeError as e:
-            self.reject("estop", str(e))
+        if (b := self._decode(msg, m.Bool, "estop")) is None:
             return False
         now = self._t(t)
         with self._lock:
@@ -240,10 +242,7 @@ class ControlLoop:
     def on_image(self, msg: m.Image | bytes, kind: str = "depth", t: float | None = None) -> bool:
         if not self.policy.has_image:
             return False
-        try:
-            img = _as(msg, m.Image)
-        except m.MessageDecodeError as e:
-            self.reject(f"{kind}_image", str(e))
+        if (img := self._decode(msg, m.Image, f"{kind}_image")) is None:
             return False
         with self._lock:
             self.images[kind] = (img, self._t(t))

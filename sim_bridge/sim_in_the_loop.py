@@ -23,6 +23,7 @@ import itertools
 import json
 import os
 import sys
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -44,15 +45,22 @@ from .worlds import ENV_TYPES, Scenario, make_scenario
 _channels = itertools.count()
 
 
-def loop_config(robot: Any, base: RuntimeConfig | None = None, channel: str | None = None) -> RuntimeConfig:
+def loop_config(robot: Any, base: RuntimeConfig | None = None, channel: str | None = None,
+                enforce_deadline: bool = False) -> RuntimeConfig:
     """The runtime config for driving a simulated robot: the user's config with the CAN bus replaced by an
     in-process virtual one, the [drive] geometry of the simulated robot, ODrive velocity ramping, and
-    odometry from the simulator's nav_msgs/Odometry (the goal is given in that frame)."""
+    odometry from the simulator's nav_msgs/Odometry (the goal is given in that frame).
+
+    Deadline misses are counted against the budget either way, but by default they do not stop the robot:
+    in simulation time the world waits while the loop computes, so a miss is the host's load, not the
+    robot's, and letting it act would make results depend on the machine. ``enforce_deadline`` keeps the
+    configured miss limit (the runtime CLI does so when --budget-ms is given)."""
     base = base or RuntimeConfig()
     ch = channel or f"hdlrm-sil-{os.getpid()}-{next(_channels)}"
     can_cfg = replace(base.can, interface="virtual", channel=ch, input_mode="vel_ramp", log_file=base.can.log_file)
     odom = replace(base.odometry, source="zenoh")
-    return replace(base, can=can_cfg, drive=sim_drive_config(robot, base.drive), odometry=odom)
+    control = base.control if enforce_deadline else replace(base.control, miss_limit=2**31 - 1)
+    return replace(base, can=can_cfg, drive=sim_drive_config(robot, base.drive), odometry=odom, control=control)
 
 
 class SimInTheLoop:
@@ -67,8 +75,12 @@ class SimInTheLoop:
         sensor_hz: float = 30.0,
         lidar_noise: bool = True,
         tick_hz: float = 60.0,
+        enforce_deadline: bool = False,
+        perf_clock: Callable[[], float] = time.monotonic,
     ):
         self.policy = policy if isinstance(policy, OnnxPolicy) else OnnxPolicy(policy)
+        self.enforce_deadline = enforce_deadline
+        self.perf_clock = perf_clock  # what latency is measured on (wall clock; tests inject a slow one)
         self.base_config = base_config or RuntimeConfig()
         self.physics_hz, self.sensor_hz, self.lidar_noise = physics_hz, sensor_hz, lidar_noise
         self._tick_every = max(1, round(physics_hz / tick_hz))
@@ -82,7 +94,7 @@ class SimInTheLoop:
         return self.bridge.t if self.bridge is not None else 0.0
 
     def _setup(self, sc: Scenario) -> BridgeSim:
-        cfg = loop_config(sc.robot, self.base_config)
+        cfg = loop_config(sc.robot, self.base_config, enforce_deadline=self.enforce_deadline)
         self.cfg = cfg
         self._sim_bus = can.Bus(interface="virtual", channel=cfg.can.channel)
         d = cfg.drive
@@ -92,7 +104,7 @@ class SimInTheLoop:
                                 sensor_hz=self.sensor_hz, camera=self.policy.meta.image, lidar_noise=self.lidar_noise)
         self.motors = DiffDriveMotors(d, cfg.can, feed_period_s=cfg.control.watchdog_feed_period_s,
                                       clock=self._clock, threaded_rx=False)
-        self.loop = ControlLoop(self.policy, cfg, self.motors, clock=self._clock)
+        self.loop = ControlLoop(self.policy, cfg, self.motors, clock=self._clock, perf_clock=self.perf_clock)
         if not self.loop.start(self._clock()):
             raise RuntimeError(f"runtime could not open CAN bus {cfg.can.interface}:{cfg.can.channel}")
         return self.bridge
@@ -242,7 +254,8 @@ def run_from_runtime_cli(args: argparse.Namespace, argv: Sequence[str] = ()) -> 
     print(f"sim-in-the-loop: {policy.describe()}; pybullet {sim.physics_hz:g} Hz physics, "
           f"{sim.sensor_hz:g} Hz sensors, virtual CAN", flush=True)
     rows, extra_cols = [], {}
-    kw = dict(physics_hz=sim.physics_hz, sensor_hz=sim.sensor_hz, lidar_noise=not sim.no_lidar_noise)
+    kw = dict(physics_hz=sim.physics_hz, sensor_hz=sim.sensor_hz, lidar_noise=not sim.no_lidar_noise,
+              enforce_deadline=getattr(args, "budget_ms", None) is not None)
     for t in types:
         recs, stats = run_episodes(
             policy, t, sim.episodes, sim.seed, base,

@@ -94,3 +94,28 @@ def test_estop_over_the_full_path_stops_the_robot_and_release_resumes(tmp_path):
     v, estop_bits, armed = seen["during"]
     assert v < 0.02 and all(estop_bits) and not any(armed)  # Estop frames reached both ODrives
     assert rec.success, rec  # released: Clear_Errors, re-armed, and on to the goal
+
+
+class SlowClock:
+    """A perf clock on which every cycle of the loop takes 15 ms (the default budget is 10 ms)."""
+
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        self.t += 0.015  # per call; a cycle reads it twice (scan arrival, CAN sent)
+        return self.t
+
+
+@pytest.mark.parametrize("enforce", [False, True])
+def test_host_deadline_misses_stop_the_robot_only_when_enforced(tmp_path, enforce):
+    model = build_greedy(tmp_path / "greedy.onnx")
+    sc = easy_scenario()
+    with SimInTheLoop(model, lidar_noise=False, perf_clock=SlowClock(), enforce_deadline=enforce) as sil:
+        rec = sil.run_episode(sc)
+        st = sil.loop.status()
+    assert st["latency"]["deadline_misses"] > 10  # counted either way
+    if enforce:
+        assert not rec.success and "deadline" in st["safety_stops"] and rec.path_length < 0.5
+    else:
+        assert rec.success

@@ -116,6 +116,6 @@ def test_host_deadline_misses_stop_the_robot_only_when_enforced(tmp_path, enforc
         st = sil.loop.status()
     assert st["latency"]["deadline_misses"] > 10  # counted either way
     if enforce:
-        assert not rec.success and "deadline" in st["safety_stops"] and rec.path_length < 0.5
+        assert not rec.success and any("deadline" in k for k in st["safety_stops"]) and rec.path_length < 0.5
     else:
         assert rec.success

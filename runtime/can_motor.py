@@ -517,6 +517,8 @@ class DiffDriveMotors:
                 "estopped": self.estopped,
                 "frames_sent": self.frames_sent,
                 "frames_received": self.frames_received,
+                # CANSimple frames of other node ids: with both nodes silent, a node_id misconfiguration
+                "foreign_frames": self.foreign_frames,
                 "target_rev_s": list(self.target_rev_s),
                 "nodes": {n.name: n.as_dict(now, to) for n in (self.left, self.right)},
             }

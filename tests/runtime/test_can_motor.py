@@ -128,6 +128,19 @@ def test_heartbeat_health_silent_nodes_and_axis_error(rig):
     assert od.Cmd.SET_AXIS_STATE in nodes.cmds(1)
 
 
+def test_frames_of_other_node_ids_are_counted_in_health(rig):
+    motors, nodes, clock = rig
+    stranger = FakeODrives(motors.cfg.channel, (3,))  # an ODrive whose node_id the config does not name
+    try:
+        motors.start()
+        stranger.send_heartbeat(3)
+        motors.feed()
+        h = motors.health()
+        assert h["foreign_frames"] == 1 and h["nodes"]["left"]["silent"] and h["nodes"]["right"]["silent"]
+    finally:
+        stranger.close()
+
+
 def test_encoder_estimates_give_wheel_odometry(rig):
     motors, nodes, clock = rig
     motors.start()

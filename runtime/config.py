@@ -312,7 +312,3 @@ def load_config(path: str | Path | None) -> RuntimeConfig:
 
 def control_period(cfg: RuntimeConfig, model_period_s: float) -> float:
     return cfg.control.control_period_s or model_period_s
-
-
-def to_toml_dict(cfg: RuntimeConfig) -> dict[str, Any]:
-    return dataclasses.asdict(cfg)

@@ -396,17 +396,6 @@ class VecNavSim:
         self._zero_stats(m)
         self.prev_phi[i] = self._potential(np.array([i]))[0]
 
-    def set_pose(self, i: int, x: float, y: float, yaw: float, v: float = 0.0, omega: float = 0.0) -> None:
-        self.pose[i] = (x, y, yaw)
-        self.vel[i] = (v, omega)
-        self.prev_phi[i] = self._potential(np.array([i]))[0]
-
-    def set_peds(self, i: int, positions: np.ndarray, velocities: np.ndarray | None = None) -> None:
-        k = len(positions)
-        self.peds.pos[i, :k] = positions
-        if velocities is not None:
-            self.peds.vel[i, :k] = velocities
-
     def scenario(self, i: int) -> Scenario:
         """Env i's current scenario, pedestrians at their current state."""
         sc = self._scen[i]

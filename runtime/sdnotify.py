@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import socket
+from collections import deque
 from collections.abc import Mapping
 
 
@@ -24,7 +25,8 @@ class SdNotifier:
         pid = _int(env.get("WATCHDOG_PID"))
         if pid is not None and pid != os.getpid():
             self.watchdog_usec = None  # the watchdog is meant for another process
-        self.sent: list[str] = []
+        #: the latest notifications sent (bounded: WATCHDOG=1 goes out every few seconds for weeks)
+        self.sent: deque[str] = deque(maxlen=16)
         self.errors = 0
 
     @property

@@ -24,6 +24,10 @@ def test_notify_messages_reach_the_socket(tmp_path, abstract):
         assert sd.ready("up") and sd.watchdog() and sd.stopping()
         got = [srv.recv(4096).decode() for _ in range(3)]
         assert got == ["READY=1\nSTATUS=up", "WATCHDOG=1", "STOPPING=1"]
+        for _ in range(100):  # weeks of watchdog pings must not grow the process
+            assert sd.watchdog()
+            srv.recv(4096)
+        assert len(sd.sent) == sd.sent.maxlen and list(sd.sent)[-1] == "WATCHDOG=1"
     finally:
         srv.close()
 

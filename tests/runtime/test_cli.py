@@ -1,4 +1,7 @@
-"""hdlrm-runtime CLI: bad inputs exit 2 before any CAN frame, SIGTERM stops the robot, import hygiene."""
+"""hdlrm-runtime CLI: bad inputs exit 2 before any CAN frame, SIGTERM stops the robot.
+
+Import hygiene (no torch/pybullet/sim/training in the runtime) is tested for every module in test_runtime_deps.py.
+"""
 
 from __future__ import annotations
 
@@ -147,18 +150,3 @@ def test_signal_zero_velocity_then_idle_then_exit(tmp_path, sig):
         od.decode_set_input_vel(can.Message(arbitration_id=a, data=d, is_extended_id=False)).vel_rev_s == 0.0
         for a, d in zero
     )  # ... after zero
-
-
-def test_runtime_imports_no_torch_pybullet_sim_or_training():
-    code = (
-        "import sys\n"
-        "import hdlrm.runtime.cli, hdlrm.runtime.control_loop, hdlrm.runtime.can_motor, hdlrm.runtime.policy\n"
-        "import hdlrm.runtime.config, hdlrm.runtime.safety, hdlrm.runtime.status, hdlrm.runtime.sdnotify\n"
-        "import hdlrm.runtime.odrive\n"
-        "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'pybullet', 'gymnasium', 'onnx')\n"
-        "       or m.startswith(('hdlrm.sim_bridge', 'hdlrm.training'))]\n"
-        "print(','.join(sorted(bad)))\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == ""

@@ -485,7 +485,8 @@ class VecNavSim:
         d_ped = d_ped.min(axis=1, initial=np.inf)
         r = self.robot.radius
         static = np.minimum(d_wall, d_cyl) - r
-        # inside a box counts as collision even if no edge is near (cannot happen from outside, but be safe)
+        # boxes are in self.walls as their edges: the robot cannot get inside one without first touching an
+        # edge, and that contact ends the episode as a collision
         return np.minimum(static, d_ped - r), d_ped - r
 
     def _sigma_v2(self) -> np.ndarray:

@@ -299,7 +299,7 @@ def segments_cross(p: np.ndarray, q: np.ndarray, walls: np.ndarray) -> np.ndarra
 
 
 def box_segments(boxes: np.ndarray) -> np.ndarray:
-    """(B, 5) boxes -> (4B, 4) edge segments (counter-clockwise, outward normal on the right... any)."""
+    """(B, 5) boxes -> (4B, 4) edge segments, counter-clockwise (outward normal on each edge's right)."""
     if len(boxes) == 0:
         return np.zeros((0, 4))
     cx, cy, hx, hy, yaw = (boxes[:, i] for i in range(5))

@@ -10,6 +10,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import tomllib
 import types
 import typing
 from dataclasses import dataclass, field
@@ -17,11 +18,6 @@ from pathlib import Path
 from typing import Any
 
 from .errors import one_line
-
-try:  # Python 3.11+
-    import tomllib
-except ModuleNotFoundError:  # pragma: no cover - 3.10
-    import tomli as tomllib  # type: ignore[no-redef]
 
 
 class ConfigError(ValueError):

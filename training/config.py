@@ -10,11 +10,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, get_args, get_origin, get_type_hints
-
-import tomllib
 
 from hdlrm.runtime.model_meta import ImageSpec, ScanSpec, StateSpec
 

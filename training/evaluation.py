@@ -40,7 +40,7 @@ def evaluate_torch(
     max_steps: int = 100_000,
 ) -> dict[str, float]:
     """Returns {'sr': mean SR over types, 'sr/<type>': ..., 'cr_episodes': ..., 'timeouts': ...}."""
-    types = list(env_types or cfg.env_types)
+    types = list(dict.fromkeys(env_types or cfg.env_types))  # a type listed twice (weighted mix) once
     slots = [t for t in types for _ in range(episodes)]
     env = factory(cfg, len(slots), slots, seed)
     obs = env.reset(seed=seed)

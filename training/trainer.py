@@ -189,7 +189,11 @@ class Trainer:
         prog_f = open(self.out / "progress.csv", mode, newline="")
         eval_f = open(self.out / "eval.csv", mode, newline="")
         prog = csv.DictWriter(prog_f, PROGRESS_FIELDS)
-        eval_fields = ["step", "wall_s", "sr"] + [f"sr/{t}" for t in cfg.env_types] + ["collision_episodes", "timeouts"]
+        eval_fields = (
+            ["step", "wall_s", "sr"]
+            + [f"sr/{t}" for t in dict.fromkeys(cfg.env_types)]
+            + ["collision_episodes", "timeouts"]
+        )
         evalw = csv.DictWriter(eval_f, eval_fields, extrasaction="ignore")
         if not resumed:
             prog.writeheader()
@@ -340,7 +344,7 @@ class Trainer:
             self.checkpoint("best", with_replay=False)
         tqdm.write(
             f"[eval @ {st.step}] SR {res['sr']:.3f} "
-            + " ".join(f"{t}={res[f'sr/{t}']:.2f}" for t in cfg.env_types)
+            + " ".join(f"{t}={res[f'sr/{t}']:.2f}" for t in dict.fromkeys(cfg.env_types))
             + f" (best {st.best_sr:.3f})",
             file=sys.stderr,
         )

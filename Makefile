@@ -25,7 +25,7 @@ setup-sim: $(VENV)/.sim-installed
 setup: $(VENV)/.dev-installed
 
 run: setup-sim
-	$(VENV)/bin/hdlrm-runtime --model deploy/policy.onnx --sim --env-type structured --episodes 5 --seed 1000000
+	$(VENV)/bin/hdlrm-runtime --model deploy/policy.onnx --sim --env-type structured --episodes 5 --seed 0
 
 test: setup
 	$(PY) -m pytest

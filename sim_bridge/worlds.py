@@ -10,12 +10,12 @@ progress reward. See docs/worlds.md for every type and parameter.
 from __future__ import annotations
 
 import math
+import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import tomllib
 
 ENV_TYPES: tuple[str, ...] = ("structured", "semi", "dynamic", "corridor", "hall", "maze")
 

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
+import tomllib
 from pathlib import Path
 
 import pytest
-import tomllib
 
 from hdlrm.runtime.config import ConfigError, RuntimeConfig, config_from_dict, load_config
 

@@ -39,8 +39,8 @@ class ScanSpec:
 
     The full circle [angle_min, angle_max) is cut into ``beams`` equal bins; a bin takes the *minimum*
     valid range of the sensor beams that fall in it (the nearest obstacle is what matters for safety),
-    clipped to [range_min, range_max] and divided by range_max. ``history`` frames, newest first, are
-    stacked as channels, spaced by ``history_stride_s``.
+    clipped to [range_min, range_max], then normalised (``SCAN_NORMALISATIONS``). ``history`` frames, newest
+    first, are stacked as channels, spaced by ``history_stride_s``.
     """
 
     beams: int = 180
@@ -59,6 +59,13 @@ class ScanSpec:
     def bin_centres(self) -> list[float]:
         w = self.bin_width
         return [self.angle_min + (i + 0.5) * w for i in range(self.beams)]
+
+
+#: How clipped ranges r (m) become model inputs:
+#: ``range_over_max``  r / range_max, in [range_min/range_max, 1];
+#: ``log_range``       ln(r / range_min) / ln(range_max / range_min), in [0, 1] -- gives the first metre, where
+#:                     collisions are decided, half of the input range instead of a tenth.
+SCAN_NORMALISATIONS = ("range_over_max", "log_range")
 
 
 @dataclass(frozen=True)
@@ -152,7 +159,7 @@ class PolicyMetadata:
             raise MetadataError(f"scan range limits invalid: [{s.range_min}, {s.range_max}]")
         if not (0 < s.angle_max - s.angle_min <= 2 * math.pi + 1e-6):
             raise MetadataError(f"scan angular range invalid: [{s.angle_min}, {s.angle_max}]")
-        if s.normalisation != "range_over_max":
+        if s.normalisation not in SCAN_NORMALISATIONS:
             raise MetadataError(f"unknown scan normalisation '{s.normalisation}'")
         if s.history_stride_s <= 0 or self.control_period_s <= 0:
             raise MetadataError("history_stride_s and control_period_s must be positive")

@@ -88,8 +88,14 @@ class ScanBinner:
 
 
 def normalise_scan(binned_m: np.ndarray, spec: ScanSpec) -> np.ndarray:
-    """Metres (already clipped) -> model units in [range_min/range_max, 1]."""
-    return (np.asarray(binned_m, dtype=np.float32) / np.float32(spec.range_max)).astype(np.float32)
+    """Metres (already clipped to [range_min, range_max]) -> model units, per ``spec.normalisation``."""
+    r = np.asarray(binned_m, dtype=np.float32)
+    if spec.normalisation == "log_range":
+        lo = np.float32(spec.range_min)
+        return (np.log(r / lo) / np.float32(math.log(spec.range_max / spec.range_min))).astype(np.float32)
+    if spec.normalisation == "range_over_max":
+        return (r / np.float32(spec.range_max)).astype(np.float32)
+    raise ValueError(f"unknown scan normalisation '{spec.normalisation}'")
 
 
 def goal_in_robot_frame(

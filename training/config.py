@@ -15,7 +15,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, get_args, get_origin, get_type_hints
 
-from hdlrm.runtime.model_meta import ImageSpec, ScanSpec, StateSpec
+from hdlrm.runtime.model_meta import SCAN_NORMALISATIONS, ImageSpec, ScanSpec, StateSpec
 
 
 class ConfigError(ValueError):
@@ -56,6 +56,8 @@ class HDLRMConfig:
     #: LiDAR bins and history frames (newest first) fed to the 1D CNN; history_stride_s = control period.
     scan_beams: int = 180
     scan_history: int = 3
+    #: Scan input scaling, one of hdlrm.runtime.model_meta.SCAN_NORMALISATIONS ("range_over_max", "log_range").
+    scan_normalisation: str = "range_over_max"
     #: Optional camera branch: "" (LiDAR only), "depth" or "rgbd" (128 x 128).
     image: str = ""
     image_size: int = 128
@@ -149,6 +151,7 @@ class HDLRMConfig:
         for a in self.actions:
             need(len(a) == 2 and all(math.isfinite(x) for x in a), f"action {a} is not a finite (v, omega) pair")
         need(self.scan_history >= 1 and self.scan_beams >= 8, "scan_history >= 1 and scan_beams >= 8")
+        need(self.scan_normalisation in SCAN_NORMALISATIONS, f"scan_normalisation must be one of {SCAN_NORMALISATIONS}")
         need(self.image in ("", "depth", "rgbd"), f"image must be '', 'depth' or 'rgbd' (got '{self.image}')")
         need(0 < self.gamma < 1, "gamma must be in (0, 1)")
         need(self.lr > 0 and self.batch_size >= 1, "lr > 0 and batch_size >= 1")
@@ -169,7 +172,8 @@ class HDLRMConfig:
 
     # --- derived specs (what the ONNX metadata will declare) -------------------------------------------
     def scan_spec(self) -> ScanSpec:
-        return ScanSpec(beams=self.scan_beams, history=self.scan_history, history_stride_s=self.control_period_s)
+        return ScanSpec(beams=self.scan_beams, history=self.scan_history, history_stride_s=self.control_period_s,
+                        normalisation=self.scan_normalisation)
 
     def state_spec(self) -> StateSpec:
         return StateSpec()

@@ -12,6 +12,7 @@ from hdlrm.runtime.observation import (
     ScanHistory,
     build_state,
     clean_ranges,
+    normalise_scan,
     scan_to_model,
 )
 
@@ -83,6 +84,24 @@ def test_scan_to_model_normalises():
     assert frame.dtype == np.float32 and frame.shape == (180,)
     assert frame[0] == pytest.approx(0.2) and frame[1] == pytest.approx(1.0)
     assert n_invalid == 0
+
+
+def test_log_range_normalisation_spreads_the_first_metre():
+    spec = ScanSpec(normalisation="log_range")
+    out = normalise_scan(np.array([0.1, 1.0, 10.0, 0.2]), spec)
+    assert out.dtype == np.float32
+    assert out[:3] == pytest.approx([0.0, 0.5, 1.0], abs=1e-6)
+    assert out[3] == pytest.approx(math.log(2) / math.log(100), rel=1e-5)
+
+
+def test_unknown_normalisation_is_refused():
+    from hdlrm.runtime.model_meta import MetadataError, PolicyMetadata
+
+    with pytest.raises(ValueError, match="unknown scan normalisation"):
+        normalise_scan(np.ones(4), ScanSpec(normalisation="zscore"))
+    meta = PolicyMetadata(scan=ScanSpec(normalisation="zscore"), actions=((0.0, 0.0), (0.2, 0.0)))
+    with pytest.raises(MetadataError, match="unknown scan normalisation"):
+        meta.validate()
 
 
 def test_history_irregular_times_matches_batch_history_at_stride():

@@ -1,6 +1,6 @@
 """Training throughput and inference latency of the HDLRM models on this machine.
 
-    python bench/bench_training.py [--quick] [--json out.json]
+    python bench/bench_training.py [--config training/configs/hdlrm.toml] [--quick] [--json out.json]
 
 1. gradient updates/s at batch 64 (PER, double DQN, dueling), with eta = 0 and with the eq. 7 penalty;
 2. env steps/s during training (the real Trainer on the fast simulator, 16 envs, one update per vector step);
@@ -106,12 +106,13 @@ def latency(cfg: HDLRMConfig, n: int) -> dict[str, float]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", default="training/configs/hdlrm.toml", help="training config benchmarked")
     ap.add_argument("--quick", action="store_true", help="fewer iterations")
     ap.add_argument("--json", help="write the numbers here")
     args = ap.parse_args()
     torch.set_num_threads(1)
     q = args.quick
-    cfg = HDLRMConfig()
+    cfg = HDLRMConfig.from_toml(args.config)
     res: dict = {}
     res["updates_per_s_eta0"] = bench_updates(replace(cfg, eta=0.0), 50 if q else 200)
     res["updates_per_s_eta"] = bench_updates(cfg, 50 if q else 200)

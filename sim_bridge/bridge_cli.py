@@ -170,11 +170,7 @@ def serve(bridge: BridgeSim, pub: ZenohSensorPublisher, env_type: str, seed: int
                 if ahead > 0.002:
                     time.sleep(ahead)
         r = bridge.done
-        rec = EpisodeRecord(
-            env_type=r.env_type, seed=r.seed, success=r.success, collision=r.collision, timeout=r.timeout,
-            path_length=r.path_length, shortest_path_length=r.shortest_path_length, energy_j=r.energy_j,
-            time_s=r.time_s, frames=r.frames, contact_frames=r.contact_frames, min_ped_distance=r.min_ped_distance,
-        )
+        rec = EpisodeRecord.from_attrs(r)
         records.append(rec)
         print(episode_line(k, episodes or k + 1, rec), flush=True)
         k += 1

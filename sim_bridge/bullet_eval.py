@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import itertools
 import os
-from typing import Any
 
 import can
 import numpy as np
@@ -33,14 +32,6 @@ from .worlds import ENV_TYPES, default_config, make_scenario
 
 BACKENDS = ("pybullet", "loop")
 _channels = itertools.count()
-
-
-def _record(r: Any) -> EpisodeRecord:
-    return EpisodeRecord(
-        env_type=r.env_type, seed=r.seed, success=r.success, collision=r.collision, timeout=r.timeout,
-        path_length=r.path_length, shortest_path_length=r.shortest_path_length, energy_j=r.energy_j,
-        time_s=r.time_s, frames=r.frames, contact_frames=r.contact_frames, min_ped_distance=r.min_ped_distance,
-    )
 
 
 def _image_input(depth: np.ndarray, rgb: np.ndarray | None, spec: ImageSpec) -> np.ndarray:
@@ -103,7 +94,7 @@ def run_pybullet(policy_spec: str, env_type: str, episodes: int, seed: int = 0, 
                 left, right = wheel_speeds(float(v[0]), float(w[0]), drive)
                 bridge.axes[0].direct_command(left, bridge.t)
                 bridge.axes[1].direct_command(right, bridge.t)
-            records.append(_record(bridge.done))
+            records.append(EpisodeRecord.from_attrs(bridge.done))
             for a in bridge.axes:  # stop before the next world is built
                 a.direct_command(0.0, bridge.t)
     finally:

@@ -147,11 +147,7 @@ class SimInTheLoop:
         if bridge.last_frame is not None:
             loop.on_scan(scan_message(bridge.last_frame, sc, period).encode(), bridge.t)
         r = bridge.done
-        return EpisodeRecord(
-            env_type=r.env_type, seed=r.seed, success=r.success, collision=r.collision, timeout=r.timeout,
-            path_length=r.path_length, shortest_path_length=r.shortest_path_length, energy_j=r.energy_j,
-            time_s=r.time_s, frames=r.frames, contact_frames=r.contact_frames, min_ped_distance=r.min_ped_distance,
-        )
+        return EpisodeRecord.from_attrs(r)
 
     def stats(self) -> dict[str, Any]:
         """Runtime-side counters worth reporting after a run (latency, safety stops, CAN)."""

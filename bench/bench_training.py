@@ -1,10 +1,13 @@
 """Training throughput and inference latency of the HDLRM models on this machine.
 
     python bench/bench_training.py [--config training/configs/hdlrm.toml] [--quick] [--json out.json]
+                                   [--onnx deploy/policy.onnx other.onnx ...]
 
 1. gradient updates/s at batch 64 (PER, double DQN, dueling), with eta = 0 and with the eq. 7 penalty;
 2. env steps/s during training (the real Trainer on the fast simulator, 16 envs, one update per vector step);
-3. single-observation latency, ONNX Runtime (1 thread, no spinning) vs PyTorch eager, LiDAR and RGB-D models.
+3. single-observation latency, ONNX Runtime (1 thread, no spinning) vs PyTorch eager, LiDAR and RGB-D models
+   (freshly initialised, the config's architecture); ``--onnx`` adds ORT latency of given files (e.g. the
+   shipped policy and its int8 version).
 """
 
 from __future__ import annotations
@@ -104,11 +107,34 @@ def latency(cfg: HDLRMConfig, n: int) -> dict[str, float]:
     }
 
 
+def onnx_file_latency(path: str, n: int) -> dict[str, float]:
+    import onnxruntime as ort
+
+    from hdlrm.runtime.policy import session_options
+
+    sess = ort.InferenceSession(path, session_options(1), providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(0)
+    feeds = {}
+    for i in sess.get_inputs():
+        shape = [1 if not isinstance(d, int) else d for d in i.shape]
+        feeds[i.name] = rng.random(shape, dtype=np.float32)
+    for _ in range(20):
+        sess.run(None, feeds)
+    ts = np.empty(n)
+    for k in range(n):
+        t0 = time.perf_counter()
+        sess.run(None, feeds)
+        ts[k] = time.perf_counter() - t0
+    ts *= 1e3
+    return {"ort_p50_ms": float(np.median(ts)), "ort_p99_ms": float(np.percentile(ts, 99))}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default="training/configs/hdlrm.toml", help="training config benchmarked")
     ap.add_argument("--quick", action="store_true", help="fewer iterations")
     ap.add_argument("--json", help="write the numbers here")
+    ap.add_argument("--onnx", nargs="*", default=[], help="also time these ONNX files with ORT")
     args = ap.parse_args()
     torch.set_num_threads(1)
     q = args.quick
@@ -131,6 +157,10 @@ def main() -> None:
             f"{name:5s} ({r['params']:,} params) single obs: ORT p50 {r['ort_p50_ms']:.3f} ms p99 "
             f"{r['ort_p99_ms']:.3f} ms | torch eager p50 {r['torch_p50_ms']:.3f} ms p99 {r['torch_p99_ms']:.3f} ms"
         )
+    for path in args.onnx:
+        r = onnx_file_latency(path, 300 if q else 2000)
+        res[f"latency_file:{path}"] = r
+        print(f"{path}: ORT p50 {r['ort_p50_ms']:.3f} ms p99 {r['ort_p99_ms']:.3f} ms")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(res, f, indent=2)

@@ -50,7 +50,7 @@ def table(methods: list[tuple[str, dict[str, dict[str, Any]]]], types: list[str]
         for env, r in blocks:
             n = f" (n={r['episodes']})" if "episodes" in r else ""
             lines.append(f"| {label} | {env}{n} | {_fmt(r['success_rate'], 100, '.1f')} | "
-                         f"{_fmt(r['path_efficiency'], 1, '.2f')} | {_fmt(r['collision_rate_frames'], 100, '.1f')} | "
+                         f"{_fmt(r['path_efficiency'], 1, '.2f')} | {_fmt(r['collision_rate_frames'], 100, '.2f')} | "
                          f"{_fmt(r['energy_j'], 1, '.1f')} | {_fmt(r['collision_rate_episodes'], 100, '.1f')} | "
                          f"{_fmt(r['timeout_rate'], 100, '.1f')} | {_fmt(r['spl'], 1, '.2f')} |")  # fmt: skip
     return "\n".join(lines)

@@ -27,7 +27,7 @@ def test_table2_markdown(tmp_path, capsys):
     f.write_text(json.dumps(rows))
     assert main([f"HDLRM={f}"]) == 0
     out = capsys.readouterr().out
-    assert "| HDLRM | Structured indoor (n=10) | 90.0 | 0.80 | 2.0 | 30.0 |" in out
+    assert "| HDLRM | Structured indoor (n=10) | 90.0 | 0.80 | 2.00 | 30.0 |" in out
     assert "| HDLRM | **Average** | 80.0 |" in out
 
 

@@ -53,3 +53,55 @@ def plot_run(run_dir: str | Path, out_png: str | Path | None = None, title: str 
     fig.savefig(out, dpi=100)
     plt.close(fig)
     return out
+
+
+def plot_compare(runs: dict[str, str | Path], out_png: str | Path, title: str = "") -> Path:
+    """Several runs on one figure: training-episode success (eps-greedy, last 100) and validation SR."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a0, a1) = plt.subplots(1, 2, figsize=(11, 4))
+    for i, (label, run) in enumerate(runs.items()):
+        prog, ev = _read(Path(run) / "progress.csv"), _read(Path(run) / "eval.csv")
+        color = f"C{i}"
+        if "ep_success" in prog:
+            a0.plot(prog["step"], prog["ep_success"], color=color, label=label)
+        if "sr" in ev:
+            a1.plot(ev["step"], ev["sr"], "o-", color=color, ms=3, label=label)
+    for ax, name in ((a0, "training episodes' success (eps-greedy, last 100)"), (a1, "validation SR")):
+        ax.set_title(name)
+        ax.set_xlabel("env steps")
+        ax.set_ylim(0, 1)
+        ax.grid(alpha=0.3)
+    a1.legend(fontsize=8, loc="lower right")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    out = Path(out_png)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    ap = argparse.ArgumentParser(description="Training curves of several hdlrm-train runs on one PNG.")
+    ap.add_argument("out", help="output PNG")
+    ap.add_argument("runs", nargs="+", metavar="LABEL=RUN_DIR")
+    ap.add_argument("--title", default="")
+    args = ap.parse_args(argv)
+    runs = {}
+    for r in args.runs:
+        label, sep, path = r.rpartition("=")
+        if not sep or not (Path(path) / "progress.csv").is_file():
+            ap.error(f"'{r}' must be LABEL=RUN_DIR with a progress.csv")
+        runs[label] = path
+    print(plot_compare(runs, args.out, args.title))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -3,6 +3,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 
+import pytest
 import torch
 from training_stub import stub_factory
 
@@ -52,3 +53,18 @@ def test_plot(tmp_path, tiny_cfg):
     Trainer(tiny_cfg, tmp_path, env_factory=stub_factory, tensorboard=False, progress=False).train()
     png = plot_run(tmp_path)
     assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_plot_compare_cli(tmp_path):
+    from hdlrm.training.plotting import main
+
+    for name in ("a", "b"):
+        run = tmp_path / name
+        run.mkdir()
+        (run / "progress.csv").write_text("step,ep_success\n4000,0.1\n8000,0.5\n")
+        (run / "eval.csv").write_text("step,wall_s,sr\n8000,1.0,0.6\n")
+    out = tmp_path / "cmp.png"
+    assert main([str(out), f"A={tmp_path / 'a'}", f"B={tmp_path / 'b'}"]) == 0
+    assert out.read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(SystemExit):
+        main([str(out), f"C={tmp_path / 'missing'}"])

@@ -64,6 +64,18 @@ def bench_training_loop(cfg: HDLRMConfig, steps: int) -> dict[str, float]:
     return {"env_steps_per_s": st.step / wall, "updates": tr.agent.n_updates, "wall_s": wall}
 
 
+def call_times_ms(fn, n: int) -> np.ndarray:
+    """Wall time of n calls (ms each), after 20 warm-up calls."""
+    for _ in range(20):
+        fn()
+    ts = np.empty(n)
+    for i in range(n):
+        t0 = time.perf_counter()
+        fn()
+        ts[i] = time.perf_counter() - t0
+    return ts * 1e3
+
+
 def latency(cfg: HDLRMConfig, n: int) -> dict[str, float]:
     torch.manual_seed(0)
     net = build_network(cfg).eval()
@@ -80,22 +92,12 @@ def latency(cfg: HDLRMConfig, n: int) -> dict[str, float]:
     feeds = {k: obs[k] for k in names}
     tin = [torch.as_tensor(obs[k]) for k in names]
 
-    def timeit(fn) -> np.ndarray:
-        for _ in range(20):
-            fn()
-        ts = np.empty(n)
-        for i in range(n):
-            t0 = time.perf_counter()
-            fn()
-            ts[i] = time.perf_counter() - t0
-        return ts * 1e3
-
     def run_torch():
         with torch.no_grad():
             net(*tin)
 
-    t_ort = timeit(lambda: sess.run(["q"], feeds))
-    t_pt = timeit(run_torch)
+    t_ort = call_times_ms(lambda: sess.run(["q"], feeds), n)
+    t_pt = call_times_ms(run_torch, n)
     with torch.no_grad():
         assert np.abs(ort_q(model, obs, names) - net(*tin).numpy()).max() < 1e-4
     return {
@@ -118,14 +120,7 @@ def onnx_file_latency(path: str, n: int) -> dict[str, float]:
     for i in sess.get_inputs():
         shape = [1 if not isinstance(d, int) else d for d in i.shape]
         feeds[i.name] = rng.random(shape, dtype=np.float32)
-    for _ in range(20):
-        sess.run(None, feeds)
-    ts = np.empty(n)
-    for k in range(n):
-        t0 = time.perf_counter()
-        sess.run(None, feeds)
-        ts[k] = time.perf_counter() - t0
-    ts *= 1e3
+    ts = call_times_ms(lambda: sess.run(None, feeds), n)
     return {"ort_p50_ms": float(np.median(ts)), "ort_p99_ms": float(np.percentile(ts, 99))}
 
 

@@ -20,12 +20,26 @@ def _read(path: Path) -> dict[str, list[float]]:
     return cols
 
 
-def plot_run(run_dir: str | Path, out_png: str | Path | None = None, title: str | None = None) -> Path:
+def _pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    return plt
+
+
+def _save(fig, out: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return out
+
+
+def plot_run(run_dir: str | Path, out_png: str | Path | None = None, title: str | None = None) -> Path:
+    plt = _pyplot()
     run = Path(run_dir)
     prog, ev = _read(run / "progress.csv"), _read(run / "eval.csv")
     fig, axes = plt.subplots(2, 2, figsize=(10, 7))
@@ -48,20 +62,12 @@ def plot_run(run_dir: str | Path, out_png: str | Path | None = None, title: str 
             ax.legend(fontsize=8)
     axes[1, 0].set_yscale("log")
     fig.suptitle(title or run.name)
-    fig.tight_layout()
-    out = Path(out_png) if out_png else run / "curves.png"
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out
+    return _save(fig, Path(out_png) if out_png else run / "curves.png")
 
 
 def plot_compare(runs: dict[str, str | Path], out_png: str | Path, title: str = "") -> Path:
     """Several runs on one figure: training-episode success (eps-greedy, last 100) and validation SR."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     fig, (a0, a1) = plt.subplots(1, 2, figsize=(11, 4))
     for i, (label, run) in enumerate(runs.items()):
         prog, ev = _read(Path(run) / "progress.csv"), _read(Path(run) / "eval.csv")
@@ -78,11 +84,7 @@ def plot_compare(runs: dict[str, str | Path], out_png: str | Path, title: str = 
     a1.legend(fontsize=8, loc="lower right")
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
-    out = Path(out_png)
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out
+    return _save(fig, Path(out_png))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -21,8 +21,12 @@ import numpy as np
 
 NAMES = {"structured": "Structured indoor", "semi": "Semi-structured", "dynamic": "Dynamic open area",
          "corridor": "Corridor", "hall": "Hall", "maze": "Maze"}  # fmt: skip
-KEYS = ("success_rate", "path_efficiency", "collision_rate_frames", "energy_j", "collision_rate_episodes",
-        "timeout_rate", "spl")  # fmt: skip
+#: Table columns: (header, JSON field, scale, format). Both tables print these, in this order.
+COLUMNS = (("SR (%)", "success_rate", 100, ".1f"), ("PE", "path_efficiency", 1, ".2f"),
+           ("CR frames (%)", "collision_rate_frames", 100, ".2f"), ("EC (J)", "energy_j", 1, ".1f"),
+           ("Collisions (% ep.)", "collision_rate_episodes", 100, ".1f"), ("Timeouts (%)", "timeout_rate", 100, ".1f"),
+           ("SPL", "spl", 1, ".2f"))  # fmt: skip
+KEYS = tuple(c[1] for c in COLUMNS)
 
 
 def load(path: str | Path) -> dict[str, dict[str, Any]]:
@@ -43,25 +47,20 @@ def _fmt(x: float | None, scale: float, fmt: str) -> str:
 
 
 def table(methods: list[tuple[str, dict[str, dict[str, Any]]]], types: list[str]) -> str:
-    head = "| Method | Environment | SR (%) | PE | CR frames (%) | EC (J) | Collisions (% ep.) | Timeouts (%) | SPL |"
-    lines = [head, "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    head = "| Method | Environment | " + " | ".join(c[0] for c in COLUMNS) + " |"
+    lines = [head, "|---|---|" + "---:|" * len(COLUMNS)]
     for label, rows in methods:
         blocks = [(NAMES.get(t, t), rows[t]) for t in types if t in rows] + [("**Average**", average(rows, types))]
         for env, r in blocks:
             n = f" (n={r['episodes']})" if "episodes" in r else ""
-            lines.append(f"| {label} | {env}{n} | {_fmt(r['success_rate'], 100, '.1f')} | "
-                         f"{_fmt(r['path_efficiency'], 1, '.2f')} | {_fmt(r['collision_rate_frames'], 100, '.2f')} | "
-                         f"{_fmt(r['energy_j'], 1, '.1f')} | {_fmt(r['collision_rate_episodes'], 100, '.1f')} | "
-                         f"{_fmt(r['timeout_rate'], 100, '.1f')} | {_fmt(r['spl'], 1, '.2f')} |")  # fmt: skip
+            cells = " | ".join(_fmt(r[key], scale, fmt) for _, key, scale, fmt in COLUMNS)
+            lines.append(f"| {label} | {env}{n} | {cells} |")
     return "\n".join(lines)
 
 
 def seeds_table(methods: list[tuple[str, list[dict[str, dict[str, Any]]]]], types: list[str]) -> str:
     """One row per label: mean +- sample std over its runs of each metric's average over ``types``."""
-    cols = (("SR (%)", "success_rate", 100, ".1f"), ("PE", "path_efficiency", 1, ".2f"),
-            ("CR frames (%)", "collision_rate_frames", 100, ".2f"), ("EC (J)", "energy_j", 1, ".1f"),
-            ("Collisions (% ep.)", "collision_rate_episodes", 100, ".1f"),
-            ("Timeouts (%)", "timeout_rate", 100, ".1f"))  # fmt: skip
+    cols = COLUMNS[:-1]  # SPL left out: the seed table is about SR and safety
     lines = ["| Method | runs | " + " | ".join(c[0] for c in cols) + " |", "|---|---:|" + "---:|" * len(cols)]
     for label, runs in methods:
         avgs = [average(r, types) for r in runs]

@@ -65,6 +65,11 @@ class ZenohRuntime:
             from hdlrm.runtime.guidance.service import GuidanceService
 
             self.guidance = GuidanceService(cfg, self.loop)
+        goal_source = getattr(self.loop.meta, "goal_source", "goal_direct")
+        if cfg.guidance.mode == "off" and goal_source != "goal_direct":
+            # allowed (an operator may want goal-direct driving), but the model never saw a far goal in training
+            log.warning("model was trained on sub-goals (goal_source %s) but [guidance] mode is off: it is handed "
+                        "the goal itself; docs/guidance.md", goal_source)
         self._cmd_pub: Any = None
         self._status_pub: Any = None
         self._odom_pub: Any = None

@@ -152,8 +152,12 @@ class ZenohRuntime:
         # EstopBool: decoded on arrival, remembering whether the payload is an exact `false` (only that
         # releases); the handler sends the Estop frames on this zenoh thread, never waiting for a cycle
         # r.source: who the sample says sent it; only an allowed source may release (estop_release_sources)
+        # on_unreadable: a sample over the cap or that does not decode engages the estop (fail safe; it is
+        # counted by the transport as <topic>_oversize / _decode and by the loop as estop_unreadable)
         t.subscribe_latest(tp.estop, EstopBool, lambda r: loop.on_estop(r.msg, r.arrival_ns / 1e9, r.source),
-                           max_payload=inp.max_estop_bytes)
+                           max_payload=inp.max_estop_bytes,
+                           on_unreadable=lambda u: loop.on_estop_unreadable(f"{u.kind}: {u.reason}",
+                                                                            u.arrival_ns / 1e9, u.source))
         if (im := self.policy.meta.image) is not None:
             cap = inp.image_payload_cap(im.height, im.width)
             self._image_subs["depth"] = t.subscribe_latest(tp.depth_image, m.Image, max_payload=cap)

@@ -5,7 +5,8 @@ is exactly five bytes, the little-endian CDR encapsulation header ``00 01 00 00`
 same ``false`` with its XTypes end padding declared (``00 01 00 03`` + four zero bytes;
 docs/wire-format.md). Trailing bytes, a non-zero options field (``00 01 00 ff``) or a big-endian header are
 not a release: they are counted as rejected on ``estop`` and the estop stays latched. A ``true`` that
-decodes engages even if the payload is otherwise sloppy (stopping is always safe).
+decodes engages even if the payload is otherwise sloppy (stopping is always safe), and so does a payload
+that does not decode at all (``ControlLoop.on_estop_unreadable``: we cannot tell what it says).
 """
 
 from __future__ import annotations

@@ -175,6 +175,9 @@ class ControlLoop:
         self.guidance: Guidance | None = None
         self.policy_target = "none"  # what the policy drove to in the last cycle: goal | plan | map | online
         self.estop_active = False
+        #: estop samples that could not be read (undecodable / oversize), each of which engaged the estop
+        self.estop_unreadable = 0
+        self.last_estop_unreadable: str | None = None
         #: who latched the estop and who may release it ([safety] estop_release_sources)
         self.estop_authority = EstopAuthority(s.estop_release_sources)
         self._last_estop_frames: float | None = None
@@ -345,13 +348,18 @@ class ControlLoop:
             return None
 
     def on_estop(self, msg: m.Bool | bytes, t: float | None = None, source: str | None = None) -> bool:
-        """Engage on ``true``; release only on an exact std_msgs/Bool ``false`` (:mod:`.estop`) from an
-        allowed ``source`` (the sender's identity from the transport, :mod:`.estop_authority`). Runs on
-        the caller's thread and never waits for a scan cycle: the Estop frames (or the zero-velocity latch)
-        go out from here, under the motors' send lock only."""
+        """Engage on ``true``, and on anything that does not decode (fail safe: something arrived on the
+        estop topic and we cannot tell what it says; :meth:`on_estop_unreadable`); release only on an exact
+        std_msgs/Bool ``false`` (:mod:`.estop`) from an allowed ``source`` (the sender's identity from the
+        transport, :mod:`.estop_authority`). Runs on the caller's thread and never waits for a scan cycle:
+        the Estop frames (or the zero-velocity latch) go out from here, under the motors' send lock only.
+        Returns whether the message was acted on (engaged, or released)."""
         raw = bytes(msg) if isinstance(msg, (bytes, bytearray, memoryview)) else None
-        if (b := self._decode(msg, m.Bool, "estop")) is None:
-            return False
+        try:
+            b = _as(msg, m.Bool)
+        except m.MessageDecodeError as e:
+            self.on_estop_unreadable(f"decode: {e}", t, source)
+            return True
         now = self._t(t)
         if b.data:
             self.engage_estop(now, source)
@@ -363,14 +371,24 @@ class ControlLoop:
             return False
         return self.release_estop(now, source=source, checked=True)
 
-    def engage_estop(self, t: float | None = None, source: str | None = None) -> None:
+    def on_estop_unreadable(self, why: str, t: float | None = None, source: str | None = None) -> None:
+        """A sample on the estop topic that cannot be read (it does not decode as std_msgs/Bool, or it is
+        over inputs.max_estop_bytes; ``why`` says which): engage, as for a ``true`` from ``source``, and
+        count it (status ``estop_unreadable``). Dropping it would mean guessing that it did not say "stop".
+        The release rules are unchanged: only an exact ``false`` from an allowed source releases."""
+        with self._state_lock:
+            self.estop_unreadable += 1
+            self.last_estop_unreadable = one_line(why, 200)
+        self.engage_estop(t, source, why=f"unreadable estop sample ({one_line(why, 120)})")
+
+    def engage_estop(self, t: float | None = None, source: str | None = None, why: str = "") -> None:
         with self._estop_lock:
             self.estop_authority.hold(source)  # a second `true` while latched makes its sender a holder
             if self.estop_active:
                 return
             self.estop_active = True
             self._stop_now(StopReason.ESTOP, self._t(t))
-        log.warning("estop engaged")
+        log.warning("estop engaged%s", f": {why}" if why else "")
 
     def release_estop(self, t: float | None = None, *, source: str | None = None, checked: bool = False) -> bool:
         """Clear the estop. ``checked``: only as the estop authority allows ``source`` (decided under the
@@ -753,6 +771,7 @@ class ControlLoop:
                 StatusKey.GOAL: None if self.goal is None else list(self.goal),
                 StatusKey.GOAL_REACHED: self.goal_reached,
                 StatusKey.ESTOP: self.estop_active,
+                StatusKey.ESTOP_UNREADABLE: {"count": self.estop_unreadable, "last": self.last_estop_unreadable},
                 StatusKey.REJECTED: rejected,
                 StatusKey.REJECTED_BY_KIND: dict(self.rejected_kinds),
                 StatusKey.LAST_REJECTION: self.last_rejection,

@@ -38,6 +38,7 @@ class StatusKey(StrEnum):
     GOAL = "goal"
     GOAL_REACHED = "goal_reached"
     ESTOP = "estop"
+    ESTOP_UNREADABLE = "estop_unreadable"
     REJECTED = "rejected"
     REJECTED_BY_KIND = "rejected_by_kind"
     LAST_REJECTION = "last_rejection"
@@ -80,6 +81,9 @@ FIELD_MEANINGS: dict[StatusKey, str] = {
     StatusKey.GOAL: "current goal `[x, y]` in the odom frame, or `null`",
     StatusKey.GOAL_REACHED: "whether the current goal has been reached",
     StatusKey.ESTOP: "whether an estop is latched",
+    StatusKey.ESTOP_UNREADABLE: "`count` of samples on the estop topic that could not be read (do not decode as "
+    "std_msgs/Bool, or over `inputs.max_estop_bytes`), each of which engaged the estop; `last`: why the latest "
+    "one could not be read, or `null`",
     StatusKey.REJECTED: "dropped samples per topic; transport-level drops appear as `<topic>_decode`, "
     "`<topic>_wire` (rmw_zenoh type / hash / attachment) and `<topic>_oversize` (over the payload cap)",
     StatusKey.REJECTED_BY_KIND: "dropped samples per `<topic>/<reason>`: `decode`, `layout` (scan), "

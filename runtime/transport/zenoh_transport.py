@@ -4,7 +4,8 @@ A :class:`ZenohTransport` owns one Zenoh session. Close it explicitly (``close()
 callback threads are not daemons, so a session left open keeps the process alive.
 
 Receiving never raises on bad data: a payload that does not decode is counted in
-``transport.stats.decode_failures[topic]`` and dropped, so a malformed publisher cannot kill the loop.
+``transport.stats.decode_failures[topic]`` and dropped, so a malformed publisher cannot kill the loop
+(a subscription with ``on_unreadable`` is told about it, as about an oversize one: the estop engages).
 In rmw_zenoh style a sample whose key names another type or type hash, or that lacks a well-formed
 attachment, is counted in ``transport.stats.wire_mismatches[topic]`` and dropped before decoding.
 """
@@ -128,6 +129,19 @@ class Received(Generic[M]):
     source: str | None = None
 
 
+@dataclass(frozen=True)
+class Unreadable:
+    """A sample that reached a subscription and passed the wire checks, but could not be read: ``kind``
+    "oversize" (over the subscription's payload cap, not copied) or "decode" (the payload does not decode).
+    Handed to a subscription's ``on_unreadable`` hook after it was counted (the estop topic engages on it)."""
+
+    topic: str
+    kind: str
+    reason: str
+    arrival_ns: int
+    source: str | None = None
+
+
 def sample_source(sample: zenoh.Sample, attachment: Attachment | None) -> str | None:
     """The sender's claimed identity: the rmw_zenoh publisher GID from the attachment, else the Zenoh session
     id of the sample's ``source_info`` (set by this project's bridge-style publishers), else None."""
@@ -225,13 +239,16 @@ class Subscription(Generic[M]):
 
     def __init__(self, transport: ZenohTransport, topic: str, msg_cls: type[M], key: str,
                  handler: Callable[[Received[M]], Any] | None, latest: str = "ring", *,
-                 max_payload: int | None = None, decoder: Callable[[bytes], M] | None = None):
+                 max_payload: int | None = None, decoder: Callable[[bytes], M] | None = None,
+                 on_unreadable: Callable[[Unreadable], Any] | None = None):
         if latest not in ("ring", "slot"):
             raise ValueError(f"latest must be 'ring' or 'slot', got {latest!r}")
         self.topic, self.msg_cls, self.key = topic, msg_cls, key
         #: payloads larger than this (bytes) are dropped and counted before they are copied or decoded
         self.max_payload = max_payload
         self._decoder: Callable[[bytes], M] = decoder if decoder is not None else msg_cls.decode
+        #: called (on the receiving thread) with every sample dropped as oversize or undecodable
+        self._on_unreadable = on_unreadable
         self._t = transport
         self._handler = handler
         self._slot: _LatestSlot[M] | None = None
@@ -287,6 +304,8 @@ class Subscription(Generic[M]):
             with t.stats._lock:  # nothing copied, nothing decoded: a 50 MB sample costs a length check
                 t.stats.oversize[self.topic] = t.stats.oversize.get(self.topic, 0) + 1
                 t.stats.last_oversize[self.topic] = size
+            self._unreadable(sample, att, arrival_ns, "oversize",
+                             f"payload of {size} bytes over the {self.max_payload}-byte cap")
             return None
         payload = sample.payload.to_bytes()
         if t.tap is not None:  # recording: the raw CDR exactly as received, malformed samples included
@@ -296,10 +315,20 @@ class Subscription(Generic[M]):
         except MessageDecodeError as e:
             t.stats._inc(t.stats.decode_failures, self.topic)
             t.stats.last_decode_error[self.topic] = str(e)
+            self._unreadable(sample, att, arrival_ns, "decode", str(e))
             return None
         # bridge style carries no attachment; a foreign one is ignored (the payload is still good)
         t.stats._inc(t.stats.received, self.topic)
         return Received(msg, arrival_ns, self.topic, str(sample.key_expr), att, sample_source(sample, att))
+
+    def _unreadable(self, sample: zenoh.Sample, att: Attachment | None, arrival_ns: int, kind: str,
+                    reason: str) -> None:
+        if self._on_unreadable is None:
+            return
+        try:
+            self._on_unreadable(Unreadable(self.topic, kind, reason, arrival_ns, sample_source(sample, att)))
+        except Exception as e:  # noqa: BLE001 - as for handlers: never kill the zenoh thread
+            self._t._handler_failed(self.topic, e)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         arrival = time.monotonic_ns()
@@ -515,6 +544,7 @@ class ZenohTransport:
         latest: str = "ring",
         max_payload: int | None = None,
         decoder: Callable[[bytes], M] | None = None,
+        on_unreadable: Callable[[Unreadable], Any] | None = None,
     ) -> Subscription[M]:
         """Subscribe to ``topic``. No handler: only the newest sample is kept (sensors), in a
         RingChannel(1) (``latest="ring"``) or decoded on arrival into a one-slot mailbox
@@ -524,9 +554,12 @@ class ZenohTransport:
 
         ``max_payload``: samples larger than this many bytes are dropped before they are copied or decoded
         (counted in ``stats.oversize``). ``decoder``: bytes -> message instead of ``msg_cls.decode`` (e.g.
-        LaserScan.decode with the configured beam limit); it must raise only MessageDecodeError."""
+        LaserScan.decode with the configured beam limit); it must raise only MessageDecodeError.
+        ``on_unreadable``: called with an :class:`Unreadable` for every sample dropped as oversize or
+        undecodable (after counting; rmw_zenoh wire mismatches are not passed on), for topics where an
+        unreadable sample must be acted on rather than dropped (the estop)."""
         sub = Subscription(self, topic, msg_cls, self.sub_key(topic, msg_cls), handler, latest,
-                           max_payload=max_payload, decoder=decoder)
+                           max_payload=max_payload, decoder=decoder, on_unreadable=on_unreadable)
         self._entities.append(sub)
         return sub
 

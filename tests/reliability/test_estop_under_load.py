@@ -241,10 +241,10 @@ def test_only_an_exact_false_releases(tmp_path):
         live.loop.on_estop(ESTOP_TRUE)
         for bad in (ESTOP_FALSE_TRAILING, ESTOP_FALSE_BAD_OPTIONS, ESTOP_FALSE + b"\x00" * 1_000_000,
                     ESTOP_FALSE + b"\x00\x00\x00", b"\x00\x00\x00\x00\x00"):  # padding; big-endian header
-            assert not live.loop.on_estop(bad)
+            live.loop.on_estop(bad)  # refused, or (undecodable) engaged again: never released
             assert live.loop.estop_active
         st = live.loop.status()
-        assert st["estop"] and st["rejected"]["estop"] >= 3
+        assert st["estop"] and st["rejected"]["estop"] >= 1 and st["estop_unreadable"]["count"] >= 3
         assert "release ignored" in st["last_rejection"]
         # the transport path: EstopBool remembers whether the payload was exact (alignment padding decodes
         # as a Bool but is not the exact five bytes)
@@ -256,7 +256,7 @@ def test_only_an_exact_false_releases(tmp_path):
         # the same false with its XTypes end padding declared (options 00 03 + three zero bytes), as
         # CycloneDDS / zenoh-bridge-ros2dds send it, releases too; undeclared or non-zero padding does not
         live.loop.on_estop(ESTOP_TRUE)
-        assert not live.loop.on_estop(b"\x00\x01\x00\x03\x00\x00\x00\x01")
+        live.loop.on_estop(b"\x00\x01\x00\x03\x00\x00\x00\x01")  # non-zero padding: undecodable, engages
         assert live.loop.estop_active
         assert live.loop.on_estop(EstopBool.decode(b"\x00\x01\x00\x03\x00\x00\x00\x00"))
         assert not live.loop.estop_active

@@ -208,7 +208,6 @@ def test_malformed_payloads_are_counted_and_dropped(rig):
     for fn in (rig.loop.on_scan, rig.loop.on_odom, rig.loop.on_goal):
         fn(b"\x00\x01\x00\x00garbage")
         fn(b"")
-    rig.loop.on_estop(b"\xff")
     bad = scan_msg()
     bad.angle_increment = 0.0
     rig.loop.on_scan(bad)
@@ -220,9 +219,12 @@ def test_malformed_payloads_are_counted_and_dropped(rig):
     rig.loop.on_scan(bad)
     rig.loop.on_odom(odom_msg(x=float("nan")))
     st = rig.loop.status()
-    assert st["rejected"] == {"scan": 5, "odom": 3, "goal": 2, "estop": 1}
+    assert st["rejected"] == {"scan": 5, "odom": 3, "goal": 2}
     assert rig.loop.last.v == 0.4  # dropped, not acted on
     assert _moving(rig.step())  # the loop is alive
+    # the estop topic is the exception: what cannot be read there engages (tests/runtime/test_estop_unreadable.py)
+    assert rig.loop.on_estop(b"\xff") and rig.loop.estop_active
+    assert "estop" not in rig.loop.status()["rejected"] and not _moving(rig.step())
 
 
 def test_foreign_scan_layouts_are_resampled_not_rejected(rig):

@@ -561,14 +561,19 @@ class ControlLoop:
         return True
 
     def _stalled(self, scan_t: float, odom: _Odom | None) -> bool:
-        """True while the samples of this cycle arrived no later than the end of the last gap."""
-        gap_until = self._gap_until
-        if gap_until is None:
-            return False
-        if scan_t > gap_until and odom is not None and odom.t > gap_until:
-            self._gap_until = None
-            return False
-        return True
+        """True while the samples of this cycle arrived no later than the end of the last gap.
+
+        Under ``_state_lock``, as :meth:`_note_activity` sets the gap on the watchdog thread: without it a
+        cycle could read the old gap, the tick record a new one, and the cycle then clear the new one
+        (the hold after the second stall lost)."""
+        with self._state_lock:
+            gap_until = self._gap_until
+            if gap_until is None:
+                return False
+            if scan_t > gap_until and odom is not None and odom.t > gap_until:
+                self._gap_until = None
+                return False
+            return True
 
     def _stamp_stale(self, stamp_s: float) -> bool:
         """inputs.use_header_stamps: a header stamp older than the stale period, or as far in the future."""

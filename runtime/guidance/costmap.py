@@ -9,6 +9,7 @@ slam_toolbox publish axis-aligned maps.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -67,23 +68,80 @@ def disc_offsets(radius_cells: float) -> list[tuple[int, int, float]]:
     return out
 
 
+@functools.lru_cache(maxsize=16)
+def _distance_table(max_cells: float) -> tuple[int, int, np.ndarray]:
+    """For a cap of ``max_cells``: the box half-width ``r`` (offsets with ``|di|, |dj| <= r``), the sentinel
+    squared distance ``s`` (no obstacle within the box) and a float32 table ``distance[d2]`` for
+    ``d2 <= s``: ``float32(hypot(di, dj))`` where that is below the cap, else the cap. Built from the same
+    ``math.hypot`` values the per-offset construction wrote, so both give identical arrays."""
+    r = max(0, int(math.floor(max_cells)))
+    s = 2 * r * r + 1
+    cap = np.float32(max_cells)
+    table = np.full(s + 1, cap, np.float32)
+    for di in range(r + 1):
+        for dj in range(di, r + 1):
+            d = math.hypot(di, dj)
+            if d < max_cells:
+                table[di * di + dj * dj] = np.float32(d)
+    table.setflags(write=False)
+    return r, s, table
+
+
+def squared_obstacle_distance(occupied: np.ndarray, max_cells: float) -> np.ndarray:
+    """Squared Euclidean distance (integer, in cells^2) from each cell to the nearest occupied cell whose
+    offset lies in the box ``|di|, |dj| <= floor(max_cells)``; cells with none read the sentinel of
+    :func:`_distance_table` (``2 r^2 + 1``). Map it to metres-in-cells with that table.
+
+    Separable, so exact: the row pass finds each cell's nearest occupied column in its own row (``2 r``
+    shifted writes), the column pass takes ``min over |m| <= r`` of that squared plus ``m^2`` (``2 r``
+    shifted minima): 4 r whole-grid operations on uint16 instead of one per offset of the disc (~ pi r^2),
+    which is what made a 40 x 40 m costmap cost ~10 ms."""
+    occ = np.asarray(occupied, bool)
+    h, w = occ.shape
+    r, s, _ = _distance_table(max_cells)
+    dtype = np.uint16 if s + r * r < np.iinfo(np.uint16).max else np.int64
+    row = np.full((h, w), s, dtype)
+    for k in range(min(r, w - 1), 0, -1):  # far to near: a nearer obstacle in the row overwrites
+        kk = dtype(k * k)
+        np.copyto(row[:, k:], kk, where=occ[:, :-k])
+        np.copyto(row[:, :-k], kk, where=occ[:, k:])
+    np.copyto(row, dtype(0), where=occ)
+    d2 = row.copy()
+    tmp = np.empty_like(row)
+    for m in range(1, min(r, h - 1) + 1):
+        t = tmp[: h - m]
+        np.add(row[m:], dtype(m * m), out=t)
+        np.minimum(d2[:-m], t, out=d2[:-m])
+        np.add(row[:-m], dtype(m * m), out=t)
+        np.minimum(d2[m:], t, out=d2[m:])
+    return d2
+
+
 def obstacle_distance(occupied: np.ndarray, max_cells: float) -> np.ndarray:
     """Euclidean distance (in cells, float32) from each cell to the nearest occupied cell, capped at
-    ``max_cells`` (cells farther away read ``max_cells``). Exact within the cap: one shifted minimum per
-    offset of the disc, no per-cell Python loop."""
-    h, w = occupied.shape
-    dist = np.full((h, w), np.float32(max_cells), dtype=np.float32)
-    if not occupied.any():
-        return dist
-    # offsets from far to near, each writing its distance where the shifted cell is occupied: a nearer
-    # obstacle is written later and wins, so every cell ends with its nearest obstacle's distance
-    for di, dj, d in sorted(disc_offsets(max_cells), key=lambda o: -o[2]):
-        if d >= max_cells or abs(di) >= h or abs(dj) >= w:
-            continue
-        src = occupied[max(0, -di): h - max(0, di), max(0, -dj): w - max(0, dj)]
-        dst = dist[max(0, di): h - max(0, -di), max(0, dj): w - max(0, -dj)]
-        np.copyto(dst, np.float32(d), where=src)
-    return dist
+    ``max_cells`` (cells farther away read ``max_cells``). Exact within the cap (separable squared
+    distance, :func:`squared_obstacle_distance`, then a table lookup), no per-cell Python loop."""
+    occ = np.asarray(occupied, bool)
+    if not occ.any():
+        return np.full(occ.shape, np.float32(max_cells), dtype=np.float32)
+    table: np.ndarray = _distance_table(max_cells)[2]
+    out: np.ndarray = table[squared_obstacle_distance(occ, max_cells)]
+    return out
+
+
+def _inflation_cells(resolution: float, robot_radius_m: float, inflation_m: float) -> tuple[float, float]:
+    r_cells = max(robot_radius_m / resolution, 0.0)
+    return r_cells, max(inflation_m / resolution, r_cells + 1.0)
+
+
+def _inflate(dist: np.ndarray, r_cells: float, infl_cells: float, cost_scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """(blocked, cost) from the obstacle distance in cells; elementwise and non-increasing in ``dist``,
+    so it commutes with a min-pool of ``dist`` (what :func:`planning_costmap_from_occupied` relies on)."""
+    # a cell is blocked if the robot centred there would overlap an occupied cell (cell half-width slack)
+    blocked = dist <= r_cells
+    frac = np.clip((infl_cells - dist) / max(infl_cells - r_cells, 1e-6), 0.0, 1.0)
+    cost = (1.0 + cost_scale * frac).astype(np.float32)
+    return blocked, cost
 
 
 @dataclass
@@ -123,14 +181,8 @@ class Costmap:
     @classmethod
     def from_occupied(cls, occupied: np.ndarray, geometry: GridGeometry, robot_radius_m: float,
                       inflation_m: float, cost_scale: float = 3.0) -> Costmap:
-        res = geometry.resolution
-        r_cells = max(robot_radius_m / res, 0.0)
-        infl_cells = max(inflation_m / res, r_cells + 1.0)
-        dist = obstacle_distance(occupied, infl_cells)
-        # a cell is blocked if the robot centred there would overlap an occupied cell (cell half-width slack)
-        blocked = dist <= r_cells
-        frac = np.clip((infl_cells - dist) / max(infl_cells - r_cells, 1e-6), 0.0, 1.0)
-        cost = (1.0 + cost_scale * frac).astype(np.float32)
+        r_cells, infl_cells = _inflation_cells(geometry.resolution, robot_radius_m, inflation_m)
+        blocked, cost = _inflate(obstacle_distance(occupied, infl_cells), r_cells, infl_cells, cost_scale)
         return cls(geometry, blocked, cost, occupied)
 
 
@@ -172,6 +224,48 @@ def _pool(a: np.ndarray, k: int, op: np.ufunc) -> np.ndarray:
 def planning_costmap(data: np.ndarray, geometry: GridGeometry, robot_radius_m: float, inflation_m: float,
                      plan_resolution_m: float = 0.0, unknown_is_free: bool = True) -> Costmap:
     """Occupancy (int8, -1 / 0..100) -> inflated costmap at the planning resolution (see :func:`coarsen`)."""
-    cm = Costmap.from_occupancy(data, geometry, robot_radius_m, inflation_m, unknown_is_free=unknown_is_free)
-    factor = 1 if plan_resolution_m <= 0 else max(1, int(round(plan_resolution_m / geometry.resolution)))
-    return coarsen(cm, factor)
+    d = np.asarray(data)
+    if d.shape != geometry.shape:
+        raise ValueError(f"occupancy shape {d.shape} does not match the grid {geometry.shape}")
+    occupied = d >= OCCUPIED_THRESHOLD
+    if not unknown_is_free:
+        occupied |= d == UNKNOWN
+    return planning_costmap_from_occupied(occupied, geometry, robot_radius_m, inflation_m, plan_resolution_m)
+
+
+def pooling_factor(resolution: float, plan_resolution_m: float) -> int:
+    """Fine cells per coarse cell side for planning at ``plan_resolution_m`` (1 = the map's own cells)."""
+    return 1 if plan_resolution_m <= 0 else max(1, int(round(plan_resolution_m / resolution)))
+
+
+def planning_costmap_from_occupied(occupied: np.ndarray, geometry: GridGeometry, robot_radius_m: float,
+                                   inflation_m: float, plan_resolution_m: float = 0.0,
+                                   cost_scale: float = 3.0) -> Costmap:
+    """Obstacle mask (H, W) bool -> the planning costmap; identical to
+    ``coarsen(Costmap.from_occupied(...), factor)`` but pooled before inflating: the squared obstacle
+    distance (integers) is min-pooled to the coarse cells and blocked / cost computed there, which is
+    exact because both are non-increasing functions of the distance (max of f = f of the min), and costs
+    a quarter of the float work at 0.2 m over a 0.1 m map."""
+    occ = np.asarray(occupied, bool)
+    if occ.shape != geometry.shape:
+        raise ValueError(f"obstacle mask shape {occ.shape} does not match the grid {geometry.shape}")
+    factor = pooling_factor(geometry.resolution, plan_resolution_m)
+    if factor <= 1:
+        return Costmap.from_occupied(occ, geometry, robot_radius_m, inflation_m, cost_scale)
+    g = geometry
+    r_cells, infl_cells = _inflation_cells(g.resolution, robot_radius_m, inflation_m)
+    _, sentinel, table = _distance_table(infl_cells)
+    h, w = g.height, g.width
+    hc, wc = -(-h // factor), -(-w // factor)
+    # padding cells read "no obstacle near" (cost 1, free), as coarsen() pads with cost 1 / not blocked
+    d2 = np.full((hc * factor, wc * factor), sentinel,
+                 np.uint16 if sentinel < np.iinfo(np.uint16).max else np.int64)
+    if occ.any():
+        d2[:h, :w] = squared_obstacle_distance(occ, infl_cells)
+    else:
+        d2[:h, :w] = sentinel
+    blocked, cost = _inflate(table[_pool(d2, factor, np.minimum)], r_cells, infl_cells, cost_scale)
+    o = np.zeros((hc * factor, wc * factor), bool)
+    o[:h, :w] = occ
+    return Costmap(GridGeometry(g.origin_x, g.origin_y, g.resolution * factor, wc, hc), blocked, cost,
+                   _pool(o, factor, np.logical_or))

@@ -1,0 +1,72 @@
+"""The separable obstacle distance and the pool-before-inflate costmap give exactly the arrays of the
+per-offset construction they replaced (the fast simulator's map guidance depends on identical costmaps)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from hdlrm.runtime.guidance.costmap import (
+    Costmap,
+    GridGeometry,
+    coarsen,
+    disc_offsets,
+    obstacle_distance,
+    planning_costmap,
+    planning_costmap_from_occupied,
+)
+
+
+def per_offset_distance(occupied: np.ndarray, max_cells: float) -> np.ndarray:
+    """The previous construction: one shifted write per offset of the disc, far to near."""
+    h, w = occupied.shape
+    dist = np.full((h, w), np.float32(max_cells), dtype=np.float32)
+    if not occupied.any():
+        return dist
+    for di, dj, d in sorted(disc_offsets(max_cells), key=lambda o: -o[2]):
+        if d >= max_cells or abs(di) >= h or abs(dj) >= w:
+            continue
+        src = occupied[max(0, -di): h - max(0, di), max(0, -dj): w - max(0, dj)]
+        dst = dist[max(0, di): h - max(0, -di), max(0, dj): w - max(0, -dj)]
+        np.copyto(dst, np.float32(d), where=src)
+    return dist
+
+
+@pytest.mark.parametrize("max_cells", [0.6 / 0.1, 5.0, 2.5, 1.0, 0.5, 0.6 / 0.05, 3.3])
+@pytest.mark.parametrize("shape", [(37, 53), (5, 80), (64, 3)])
+def test_separable_distance_equals_the_per_offset_one(max_cells: float, shape: tuple[int, int]) -> None:
+    rng = np.random.default_rng(int(max_cells * 100) + shape[0])
+    for density in (0.0, 0.01, 0.1, 0.6):
+        occ = rng.random(shape) < density
+        np.testing.assert_array_equal(obstacle_distance(occ, max_cells), per_offset_distance(occ, max_cells))
+
+
+@pytest.mark.parametrize("res, plan_res", [(0.1, 0.2), (0.1, 0.3), (0.05, 0.2), (0.1, 0.0), (0.1, 0.1)])
+def test_pooled_planning_costmap_equals_coarsened_inflation(res: float, plan_res: float) -> None:
+    rng = np.random.default_rng(7)
+    for h, w in ((41, 67), (80, 80), (13, 9)):
+        geo = GridGeometry(-1.0, 2.0, res, w, h)
+        data = np.where(rng.random((h, w)) < 0.04, 100, 0).astype(np.int8)
+        data[rng.random((h, w)) < 0.1] = -1
+        for unknown_is_free in (True, False):
+            fine = Costmap.from_occupancy(data, geo, 0.22, 0.6, unknown_is_free=unknown_is_free)
+            factor = 1 if plan_res <= 0 else max(1, round(plan_res / res))
+            ref = coarsen(fine, factor)
+            got = planning_costmap(data, geo, 0.22, 0.6, plan_res, unknown_is_free=unknown_is_free)
+            assert got.geometry == ref.geometry
+            np.testing.assert_array_equal(got.blocked, ref.blocked)
+            np.testing.assert_array_equal(got.cost, ref.cost)
+            assert got.cost.dtype == ref.cost.dtype == np.float32
+            assert got.occupied is not None and ref.occupied is not None
+            np.testing.assert_array_equal(got.occupied, ref.occupied)
+
+
+def test_costmap_from_a_mask_rejects_a_wrong_shape_and_handles_an_empty_map() -> None:
+    geo = GridGeometry(0.0, 0.0, 0.1, 20, 10)
+    with pytest.raises(ValueError, match="shape"):
+        planning_costmap_from_occupied(np.zeros((20, 10), bool), geo, 0.22, 0.6, 0.2)
+    cm = planning_costmap_from_occupied(np.zeros((10, 20), bool), geo, 0.22, 0.6, 0.2)
+    assert cm.blocked.shape == (5, 10) and not cm.blocked.any() and (cm.cost == 1.0).all()
+    assert math.isclose(cm.geometry.resolution, 0.2)

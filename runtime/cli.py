@@ -35,7 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="hdlrm-runtime",
         description="Run an HDLRM policy: LaserScan/Odometry/goal over Zenoh in, ODrive CAN commands out.",
-        epilog="Options and defaults: deploy/runtime.toml. --sim takes --env-type/--episodes/--seed/--json "
+        epilog="Options and defaults: deploy/runtime.toml. --sim takes --env-type/--episodes/--seed/--json/--guidance "
         "(pip install 'hdlrm[sim]'). Exit: 0 stop, 1 failure, 2 bad input.",
     )
     a = p.add_argument

@@ -285,7 +285,23 @@ def _sim_parser() -> argparse.ArgumentParser:
     p.add_argument("--physics-hz", type=float, default=240.0)
     p.add_argument("--sensor-hz", type=float, default=30.0)
     p.add_argument("--no-lidar-noise", action="store_true")
+    p.add_argument("--guidance", default="auto", choices=["auto", "none", "map", "online"],
+                   help="sub-goals (docs/guidance.md): auto = as the runtime config's [guidance] would on a robot "
+                        "with no map server (mode off: none; map / plan: the world's true map; otherwise "
+                        "online if [guidance] online, else none); map = the true map as a static map")
     return p
+
+
+def sim_guidance(choice: str, cfg: RuntimeConfig) -> str:
+    """The sim-in-the-loop guidance for ``--guidance`` (``auto`` follows the runtime config)."""
+    if choice != "auto":
+        return choice
+    mode = cfg.guidance.mode
+    if mode == "off":
+        return "none"
+    if mode in ("map", "plan"):  # the simulator stands in for the map server / global planner
+        return "map"
+    return "online" if cfg.guidance.online else "none"
 
 
 def _average(rows: list[dict[str, Any]], label: str, seed: int) -> dict[str, Any]:
@@ -313,11 +329,12 @@ def run_from_runtime_cli(args: argparse.Namespace, argv: Sequence[str] = ()) -> 
         print(f"hdlrm-runtime: error: {e}", file=sys.stderr)
         return exit_code(e)
     label = Path(args.model).stem
+    guidance = sim_guidance(sim.guidance, base)
     print(f"sim-in-the-loop: {policy.describe()}; pybullet {sim.physics_hz:g} Hz physics, "
-          f"{sim.sensor_hz:g} Hz sensors, virtual CAN", flush=True)
+          f"{sim.sensor_hz:g} Hz sensors, virtual CAN, guidance {guidance}", flush=True)
     rows, extra_cols = [], {}
     kw = dict(physics_hz=sim.physics_hz, sensor_hz=sim.sensor_hz, lidar_noise=not sim.no_lidar_noise,
-              enforce_deadline=getattr(args, "budget_ms", None) is not None)
+              enforce_deadline=getattr(args, "budget_ms", None) is not None, guidance=guidance)
     if base.record.path:  # --sim --record DIR: one MCAP per episode in DIR (docs/recording.md)
         kw["record_dir"] = base.record.path
     for t in types:

@@ -31,7 +31,12 @@ The shield takes the best Q among admissible actions. If none is admissible, the
   the best-Q in-place action of the table (v = 0 entries), or omega = 0 if the table has none. Turning in
   place does not move the disc footprint, so it never reduces static clearance.
 
-numpy only, no per-beam or per-action Python loop; ``bench/bench_shield.py`` measures a cycle.
+numpy only, no per-beam or per-action Python loop (the only loop is over the few candidate segments when
+they are matched to the previous cycle's); ``bench/bench_shield.py`` measures a cycle. At these sizes (180
+sectors, 22 actions x 10 steps) numpy's per-call overhead, not arithmetic, is the cost, so a cycle is kept to
+few calls: the rollouts are one batched computation from tables built for the action table, static points are
+culled exactly to what the first ``ttc_min_s`` of any rollout can reach, moving discs to what can come near
+over the horizon, and the fallback's whole-horizon ranking (``steps_clear``) is computed only when needed.
 """
 
 from __future__ import annotations
@@ -113,7 +118,12 @@ class ShieldDecision:
 
 class SafetyShield:
     """One robot's shield. Keeps the previous cycle's segment centroids for the moving-obstacle tracker;
-    call :meth:`reset` at a new episode / goal."""
+    call :meth:`reset` at a new episode / goal.
+
+    At these sizes numpy's per-call overhead (~0.5-2 us), not arithmetic, is what a cycle costs, so everything
+    that depends only on the action table and the scan layout is built once here: the rollout tables
+    (targets and acceleration bounds per step, the prefix-sum matrices that turn speeds into headings and
+    positions), the sector directions, and the buffers the cycle writes into."""
 
     def __init__(self, actions: np.ndarray | list[tuple[float, float]], params: ShieldParams | None = None):
         self.p = params or ShieldParams()
@@ -121,46 +131,70 @@ class SafetyShield:
         if len(self.actions) == 0:
             raise ValueError("shield: the action table is empty")
         p = self.p
-        self.t = np.linspace(p.horizon_s / p.steps, p.horizon_s, p.steps)  # (T,)
+        n_a, n_t = len(self.actions), p.steps
         self.dt = p.horizon_s / p.steps
+        self.t = np.linspace(self.dt, p.horizon_s, p.steps)  # (T,)
         self._tcol = self.t[:, None]  # (T, 1)
         # a violation at rollout step k < these counts happens before the time-to-collision threshold
         self._k_static = int(np.searchsorted(self.t, p.ttc_min_s - 1e-9))
         self._k_moving = int(np.searchsorted(self.t, p.ttc_moving_min_s - 1e-9))
-        self._dv, self._dw = p.accel_max_mps2 * self._tcol, p.alpha_max_radps2 * self._tcol
-        self._neg_dv, self._neg_dw = -self._dv, -self._dw
-        self._none_c, self._none_r, self._no_mask = np.zeros(0, complex), np.zeros(0), np.zeros(0, bool)
-        self._av, self._aw = self.actions[None, :, 0], self.actions[None, :, 1]  # (1, A)
-        self._xy1 = np.ones((3, p.steps * len(self.actions)))
+        # rollout tables, (2, T, A): row 0 forward speed, row 1 yaw rate. A step's speed approaches the action's
+        # target at the acceleration limit: v0 + clip(target - v0, -a t, a t); only v0, w0 change per cycle.
+        self._target = np.empty((2, n_t, n_a))
+        self._target[0] = self.actions[:, 0]
+        self._target[1] = self.actions[:, 1]
+        self._limit = np.stack([p.accel_max_mps2 * self._tcol, p.alpha_max_radps2 * self._tcol])  # (2, T, 1)
+        self._neg_limit = -self._limit
+        self._vw0 = np.zeros((2, 1, 1))
+        self._vw = np.empty((2, n_t, n_a))
+        # prefix sums as matrix products over the step axis: midpoint heading dt (sum_{j<=k} w_j - w_k / 2), and
+        # position dt sum_{j<=k} v_j (cos, sin)(heading_j)
+        lower = np.tril(np.ones((n_t, n_t)))
+        self._heading_sum = self.dt * (lower - 0.5 * np.eye(n_t))
+        self._position_sum = self.dt * lower
+        self._cos_sin = np.empty((2, n_t, n_a))
+        # every rollout point as a column [x, y, 1] (step-major: the first k * A columns are the first k steps),
+        # so that |X - p|^2 - |X|^2 = [-2 px, -2 py, |p|^2] . [x, y, 1] is one matrix product for all points
+        self._xy1 = np.ones((3, n_t * n_a))
+        self._xy = self._xy1[:2].reshape(2, n_t, n_a)
+        self._xx = np.empty((2, n_t * n_a))
+        self._norm2 = np.empty(n_t * n_a)  # |X|^2
+        self._traj = np.empty((n_t, n_a), complex)  # the same points as x + iy, for the moving discs
         self.reach = p.robot_radius_m + p.margin_m + float(np.abs(self.actions[:, 0]).max()) * p.horizon_s + 0.05
         self.track_range = self.reach + p.max_speed_mps * p.horizon_s
-        in_place = np.nonzero(self.actions[:, 0] == 0.0)[0]
-        self.in_place = in_place
-        self._geom: dict[tuple[int, float, float], tuple[int, np.ndarray]] = {}
-        self.steps_clear = np.zeros(len(self.actions), dtype=np.int64)
+        self._v_table_max = float(np.abs(self.actions[:, 0]).max())
+        self.in_place = np.nonzero(self.actions[:, 0] == 0.0)[0]
+        self._action_list = [(float(v), float(w)) for v, w in self.actions]
+        self._geom: dict[tuple[int, float, float], _ScanLayout] = {}
+        self._none_c, self._none_r, self._no_mask = np.zeros(0, complex), np.zeros(0), np.zeros(0, bool)
+        # the last cycle's static sectors within reach (None: none that can violate), their point rows, the
+        # squared violation distance and the moving discs' (T, A) violations: the on-demand fallback ranking
+        self._last_near: np.ndarray | None = None
+        self._last_rows = np.zeros((0, 3))
+        self._last_reach2 = -1.0
+        self._last_mviol: np.ndarray | None = None
+        self._steps_clear: np.ndarray | None = np.full(n_a, n_t, dtype=np.int64)
         self.reset()
 
     def reset(self) -> None:
-        self._prev_c = np.zeros(0, complex)  # previous cycle's candidate centroids, odometry frame (x + iy)
-        self._prev_v = np.zeros(0, complex)  # their velocities
+        self._prev_c: list[complex] = []  # previous cycle's candidate centroids, odometry frame (x + iy)
+        self._prev_v: list[complex] = []  # their velocities
         self._prev_t = 0.0
 
     # --- scan geometry ---------------------------------------------------------------------------------
-    def _geometry(self, n: int, angle_min: float, inc: float) -> tuple[int, np.ndarray]:
-        """(group size, unit direction e^{i angle} of each pooled sector) for a scan layout (cached)."""
+    def _geometry(self, n: int, angle_min: float, inc: float) -> _ScanLayout:
+        """Pooling factor, sector directions and buffers for a scan layout (cached)."""
         key = (n, float(angle_min), float(inc))
         g = self._geom.get(key)
         if g is None:
-            k = n // self.p.bins if n >= self.p.bins and n % self.p.bins == 0 else 1
-            idx = np.arange(n // k) * k + 0.5 * (k - 1)
-            g = (k, np.exp(1j * (angle_min + inc * idx)))
+            g = _ScanLayout(n, self.p.bins, angle_min, inc)
             self._geom[key] = g
             if len(self._geom) > 8:
                 self._geom.pop(next(iter(self._geom)))
         return g
 
     # --- moving obstacles ------------------------------------------------------------------------------
-    def _moving(self, rf: np.ndarray, z: np.ndarray, pose: tuple[float, float, float],
+    def _moving(self, g: _ScanLayout, rf: np.ndarray, z: np.ndarray, pose: tuple[float, float, float],
                 t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Moving segments as discs in the robot frame: centre (K,) complex, velocity (K,) complex, radius
         (K,), and a (sectors,) mask of the sectors that belong to them (not used as static points).
@@ -168,108 +202,173 @@ class SafetyShield:
         Points are complex numbers x + iy: one array operation instead of two per step."""
         p = self.p
         n = rf.size
-        brk = np.empty(n, bool)
-        brk[0] = True
-        np.greater(np.abs(np.diff(rf)), p.segment_jump_m + 0.05 * rf[1:], out=brk[1:])
-        starts = np.flatnonzero(brk)
-        ends = np.empty_like(starts)
-        ends[:-1] = starts[1:]
-        ends[-1] = n
-        ends -= 1
-        cz = np.add.reduceat(z, starts) / (ends - starts + 1)
-        width = np.abs(z[ends] - z[starts])
-        cand = np.flatnonzero((width < p.max_width_m) & (np.abs(cz) < self.track_range))
+        brk = g.breaks  # (n + 1,): brk[0] and brk[n] stay True, so its nonzeros are the starts and then n
+        jump = rf[1:] - rf[:-1]
+        np.abs(jump, out=jump)
+        tol = rf[1:] * 0.05
+        tol += p.segment_jump_m
+        np.greater(jump, tol, out=brk[1:n])
+        bounds = brk.nonzero()[0]
+        starts = bounds[:-1]
+        counts = bounds[1:] - starts
+        cz = np.add.reduceat(z, starts)
+        cz /= counts
+        width = np.abs(z[bounds[1:] - 1] - z[starts])
+        cand = ((width < p.max_width_m) & (np.abs(cz) < self.track_range)).nonzero()[0]
         kz = cz[cand]
         rot = complex(math.cos(pose[2]), math.sin(pose[2]))
-        cur = kz * rot + complex(pose[0], pose[1])  # centroids in the odometry frame
+        cur = (kz * rot + complex(pose[0], pose[1])).tolist()  # centroids in the odometry frame
         prev, dt = self._prev_c, t - self._prev_t
-        vel = np.zeros(len(cand), complex)
-        if len(prev) and len(cand) and dt > 1e-3:
-            d = np.abs(cur[:, None] - prev[None, :])
-            j = d.argmin(axis=1)
-            a = p.velocity_smoothing
-            vel = ((1 - a) / dt * (cur - prev[j]) + a * self._prev_v[j]) * (d.min(axis=1) < p.gate_m)
-            sp = np.abs(vel)
-            vel *= np.minimum(p.max_speed_mps / np.maximum(sp, 1e-9), sp >= p.min_speed_mps)  # cap; 0 if slow
-        self._prev_c, self._prev_v, self._prev_t = cur, vel, t
-        mv = np.flatnonzero(vel)
-        if len(mv) == 0:
+        if not prev or not cur or dt <= 1e-3:
+            self._prev_c, self._prev_v, self._prev_t = cur, [0j] * len(cur), t
             return self._none_c, self._none_c, self._none_r, self._no_mask
+        # a handful of candidates (2-6 in the benchmark's worlds): plain Python beats ~25 numpy calls here
+        a = p.velocity_smoothing
+        gain = (1 - a) / dt
+        prev_v = self._prev_v
+        vel: list[complex] = []
+        moving: list[int] = []
+        for i, c in enumerate(cur):
+            dist = [abs(c - b) for b in prev]
+            j = dist.index(min(dist))  # nearest previous centroid (the first on a tie)
+            v = 0j
+            if dist[j] < p.gate_m:
+                v = gain * (c - prev[j]) + a * prev_v[j]
+                sp = abs(v)
+                if sp >= p.min_speed_mps:
+                    v = v * min(p.max_speed_mps / max(sp, 1e-9), 1.0)  # capped
+                    if v:
+                        moving.append(i)
+                else:
+                    v = 0j  # too slow to tell from noise
+            vel.append(v)
+        self._prev_c, self._prev_v, self._prev_t = cur, vel, t
+        if not moving:
+            return self._none_c, self._none_c, self._none_r, self._no_mask
+        mv = np.array(moving)
         seg = cand[mv]
         flag = np.zeros(len(starts), bool)
         flag[seg] = True
-        mask = flag[np.cumsum(brk) - 1]
-        return kz[mv], vel[mv] / rot, 0.5 * width[seg] + 0.05, mask
+        mvel = np.array([vel[i] for i in moving]) / rot  # back to the robot frame
+        return kz[mv], mvel, 0.5 * width[seg] + 0.05, np.repeat(flag, counts)
 
     # --- the cycle -------------------------------------------------------------------------------------
+    def _rollouts(self, v0: float, w0: float) -> None:
+        """Every action's rollout points into self._xy1 / self._xy ((2, T, A) view) and |X|^2 into _norm2."""
+        vw0 = self._vw0
+        vw0[0, 0, 0] = v0
+        vw0[1, 0, 0] = w0
+        vw = np.subtract(self._target, vw0, out=self._vw)
+        np.maximum(vw, self._neg_limit, out=vw)
+        np.minimum(vw, self._limit, out=vw)
+        vw += vw0
+        heading = self._heading_sum @ vw[1]  # (T, A)
+        cs = self._cos_sin
+        np.cos(heading, out=cs[0])
+        np.sin(heading, out=cs[1])
+        cs *= vw[0]
+        np.matmul(self._position_sum, cs, out=self._xy)
+        xx = np.multiply(self._xy1[:2], self._xy1[:2], out=self._xx)
+        np.add(xx[0], xx[1], out=self._norm2)
+
     def admissible(self, ranges: np.ndarray, angle_min: float, angle_increment: float, v0: float, w0: float,
                    pose: tuple[float, float, float] = (0.0, 0.0, 0.0), t: float = 0.0) -> tuple[np.ndarray, int]:
         """(admissible mask (A,), number of moving obstacles). ranges: metres, +inf = no return, robot frame."""
         p = self.p
-        r = np.asarray(ranges, dtype=np.float64)
-        k, direction = self._geometry(r.size, angle_min, angle_increment)
-        if k > 1:  # min-pool k neighbouring beams (strided minimum: much faster than reshape().min(axis=1))
-            pooled = np.minimum(r[0::k], r[1::k])
-            for j in range(2, k):
-                np.minimum(pooled, r[j::k], out=pooled)
-            r = pooled
-        rf = np.minimum(r, _NO_RETURN)  # +inf (no return) -> far but finite: no inf * 0 = nan below
-        z = rf * direction
+        r = np.asarray(ranges)
+        g = self._geometry(r.size, angle_min, angle_increment)
+        k = g.pool
+        if k > 1:  # min-pool k neighbouring beams: a pairwise tree of strided minima (no reshape().min(axis=1))
+            views = [r[j::k] for j in range(k)]
+            while len(views) > 1:
+                odd = views[-1:] if len(views) % 2 else []
+                views = [np.minimum(views[j], views[j + 1]) for j in range(0, len(views) - 1, 2)] + odd
+            r = views[0]
+        # +inf (no return) -> far but finite (no inf * 0 = nan below); float64 whatever the scan's dtype
+        rf = np.minimum(r, _NO_RETURN, dtype=np.float64)
         near = rf < self.reach
         n_moving = 0
+        mz = mvel = mrad = self._none_c
         if p.track_moving:
-            mz, mvel, mrad, mask = self._moving(rf, z, pose, t)
+            mz, mvel, mrad, mask = self._moving(g, rf, rf * g.direction, pose, t)
             n_moving = len(mz)
             if n_moving:
                 near &= ~mask
-        sz = z[near]
-        # rollouts, laid out (T, A): velocity approaches each target at the acceleration limit, midpoint
-        # heading; (T, A) keeps cumulative sums and reductions on the first axis, where numpy is fastest
-        v = np.minimum(np.maximum(self._av - v0, self._neg_dv), self._dv)
-        v += v0
-        w = np.minimum(np.maximum(self._aw - w0, self._neg_dw), self._dw)
-        w += w0
-        thm = np.cumsum(w, axis=0)
-        thm -= 0.5 * w
-        traj = np.cumsum(v * np.exp(thm * (1j * self.dt)), axis=0)  # (T, A) positions x + iy, before the dt factor
-        traj *= self.dt
-        if sz.size:
-            # |X - p|^2 = |X|^2 + (|p|^2 - 2 X.p): the bracket is one matrix product [-2px, -2py, |p|^2].[x, y, 1]
-            pts = np.empty((sz.size, 3))
-            pts[:, 0] = sz.real
-            pts[:, 1] = sz.imag
-            pts[:, :2] *= -2.0
-            pts[:, 2] = rf[near] ** 2
-            xy1 = self._xy1
-            xy1[0] = traj.real.ravel()
-            xy1[1] = traj.imag.ravel()
-            d2 = (pts @ xy1).min(axis=0).reshape(traj.shape)
-            d2 += traj.real ** 2 + traj.imag ** 2
-            clear = np.sqrt(np.maximum(d2, 0.0))
-            clear -= p.robot_radius_m
-            now_clear = float(rf[near].min()) - p.robot_radius_m
-        else:
-            clear = np.full(traj.shape, _NO_RETURN)
-            now_clear = _NO_RETURN
+        self._rollouts(v0, w0)
+        n_a = len(self.actions)
+        ok = np.ones(n_a, bool)
+        r_near = rf[near]
+        now_clear = _NO_RETURN
+        reach_s2 = -1.0
+        if r_near.size:
+            now_clear = float(r_near.min()) - p.robot_radius_m
+            rows = g.point_rows  # (sectors, 3): [-2 px, -2 py, |p|^2] of every sector's point
+            np.multiply(rf[:, None], g.neg2_unit, out=rows[:, :2])
+            np.multiply(rf, rf, out=rows[:, 2])
+            # a static violation is a centre distance below the robot radius + the threshold; compared squared
+            reach_s = min(p.margin_m, now_clear - 0.01) + p.robot_radius_m
+            reach_s2 = reach_s * reach_s if reach_s > 0 else -1.0  # <= 0: no distance can be below it
+        ks = self._k_static
+        self._last_near = near if reach_s2 > 0 else None
+        if self._last_near is not None and ks:
+            # for the admissibility check only points the first ks steps can come close to matter: the robot
+            # travels at most max(|v0|, table max) * t there, so farther points cannot violate (exact cull)
+            cull = (max(abs(v0), self._v_table_max) * float(self.t[ks - 1]) + reach_s) * (1 + 1e-9) + 1e-9
+            pts = rows[near & (rf < cull)] if cull < self.reach else rows[near]
+            if len(pts):
+                d2 = np.minimum.reduce(pts @ self._xy1[:, : ks * n_a], axis=0)
+                d2 += self._norm2[: ks * n_a]
+                ok = ~np.logical_or.reduce((d2 < reach_s2).reshape(ks, n_a), axis=0)
+        mviol = None
         if n_moving:
-            # constant-velocity discs along the horizon: (T, A, K)
-            mpos = mz + mvel * self._tcol  # (T, K)
-            dm = np.abs(traj[..., None] - mpos[:, None, :]) - mrad
-            mclear = dm.min(axis=2)
-            mclear -= p.robot_radius_m
-            m_now = float((np.abs(mz) - mrad).min()) - p.robot_radius_m
-            # people keep coming after the robot stops: they are checked over the longer ttc_moving_min_s
-            mviol = mclear < min(p.margin_m, min(now_clear, m_now) - 0.01)
-            ok = ~mviol[: self._k_moving].any(axis=0)
-        else:
-            mviol = None
-            ok = np.ones(traj.shape[1], bool)
-        viol = clear < min(p.margin_m, now_clear - 0.01)
-        ok &= ~viol[: self._k_static].any(axis=0)
-        # steps each action stays clear of both (the horizon's step count if it never violates): the fallback
-        anyv = viol if mviol is None else viol | mviol
-        self.steps_clear = np.where(anyv.any(axis=0), anyv.argmax(axis=0), len(self.t))
+            gap = np.abs(mz) - mrad  # (K,) each disc's centre distance minus its radius, now
+            m_now = float(gap.min()) - p.robot_radius_m
+            # a disc that moves |vel| H over the horizon while the robot moves at most max(|v0|, table max) H
+            # cannot come within margin_m (the largest threshold) unless this holds: the others are left out
+            # (an exact cull, like the static one)
+            travel = max(abs(v0), self._v_table_max) * p.horizon_s
+            keep = gap - np.abs(mvel) * p.horizon_s < (travel + p.robot_radius_m + p.margin_m) * (1 + 1e-9) + 1e-9
+            if keep.any():
+                if not keep.all():
+                    mz, mvel, mrad = mz[keep], mvel[keep], mrad[keep]
+                traj = self._traj
+                traj.real = self._xy[0]
+                traj.imag = self._xy[1]
+                # constant-velocity discs along the horizon, laid out (K, T, A): the minimum over the discs is
+                # then an elementwise minimum of K (T, A) planes, not a reduction along a short last axis
+                mpos = mvel[:, None] * self.t
+                mpos += mz[:, None]  # (K, T)
+                dm = np.abs(traj - mpos[:, :, None])
+                dm -= mrad[:, None, None]
+                mclear = np.minimum.reduce(dm, axis=0)
+                mclear -= p.robot_radius_m
+                # people keep coming after the robot stops: they are checked over the longer ttc_moving_min_s
+                mviol = mclear < min(p.margin_m, min(now_clear, m_now) - 0.01)
+                if self._k_moving:
+                    ok &= ~np.logical_or.reduce(mviol[: self._k_moving], axis=0)
+        self._last_rows, self._last_reach2, self._last_mviol = g.point_rows, reach_s2, mviol
+        self._steps_clear = None
         return ok, n_moving
+
+    @property
+    def steps_clear(self) -> np.ndarray:
+        """Steps each action's rollout of the last cycle stays clear of static points and moving discs (the
+        horizon's step count if it never violates): the least-bad fallback's ranking. Computed on demand (only
+        the fallback needs the whole horizon against every point within reach)."""
+        if self._steps_clear is None:
+            self._steps_clear = self._compute_steps_clear()
+        return self._steps_clear
+
+    def _compute_steps_clear(self) -> np.ndarray:
+        n_a, n_t = len(self.actions), self.p.steps
+        viol = np.zeros((n_t, n_a), bool)
+        if self._last_near is not None:
+            d2 = np.minimum.reduce(self._last_rows[self._last_near] @ self._xy1, axis=0)
+            d2 += self._norm2
+            viol |= (d2 < self._last_reach2).reshape(n_t, n_a)
+        if self._last_mviol is not None:
+            viol |= self._last_mviol
+        return np.where(viol.any(axis=0), viol.argmax(axis=0), n_t)
 
     def select(self, q: np.ndarray, ranges: np.ndarray, angle_min: float, angle_increment: float, v0: float,
                w0: float, pose: tuple[float, float, float] = (0.0, 0.0, 0.0), t: float = 0.0) -> ShieldDecision:
@@ -278,14 +377,18 @@ class SafetyShield:
         q = np.asarray(q, dtype=np.float64).reshape(-1)
         ok, n_moving = self.admissible(ranges, angle_min, angle_increment, v0, w0, pose, t)
         best = int(q.argmax())
-        n_ok = int(ok.sum())
+        if ok[best]:
+            v, w = self._action_list[best]
+            return ShieldDecision(best, v, w, False, False, int(np.count_nonzero(ok)), n_moving)
+        n_ok = int(np.count_nonzero(ok))
         if n_ok:
             i = int(np.where(ok, q, -np.inf).argmax())
             return ShieldDecision(i, float(self.actions[i, 0]), float(self.actions[i, 1]), i != best, False, n_ok,
                                   n_moving)
         if p.fallback == "least_bad":
             # the action that stays clear longest; among those, the best Q
-            longest = self.steps_clear == self.steps_clear.max()
+            steps = self.steps_clear
+            longest = steps == steps.max()
             i = int(np.where(longest, q, -np.inf).argmax())
             return ShieldDecision(i, float(self.actions[i, 0]), float(self.actions[i, 1]), i != best, True, 0,
                                   n_moving)
@@ -293,6 +396,21 @@ class SafetyShield:
             i = int(self.in_place[q[self.in_place].argmax()])
             return ShieldDecision(i, 0.0, float(self.actions[i, 1]), i != best, True, 0, n_moving)
         return ShieldDecision(-1, 0.0, 0.0, True, True, 0, n_moving)
+
+
+class _ScanLayout:
+    """What depends only on a scan's layout (beam count, first angle, increment): the min-pooling factor,
+    each pooled sector's unit direction, and the per-cycle buffers of that size."""
+
+    def __init__(self, n: int, bins: int, angle_min: float, inc: float):
+        self.pool = n // bins if n >= bins and n % bins == 0 else 1
+        k = self.pool
+        m = n // k
+        angle = angle_min + inc * (np.arange(m) * k + 0.5 * (k - 1))
+        self.direction = np.exp(1j * angle)  # (m,) e^{i angle}
+        self.neg2_unit = -2.0 * np.stack([self.direction.real, self.direction.imag], axis=1)  # (m, 2)
+        self.point_rows = np.empty((m, 3))
+        self.breaks = np.ones(m + 1, bool)
 
 
 class QPolicy(Protocol):

@@ -171,3 +171,55 @@ def test_control_loop_drives_through_the_shield_and_counts_overrides(tmp_path) -
                 assert blocked.v_policy == 0.8 and st["shield_overrides"] == 0 and not st["shield"]["enabled"]
         finally:
             rig.close()
+
+
+def reference_static(ranges: np.ndarray, v0: float, w0: float, p: ShieldParams) -> tuple[np.ndarray, np.ndarray]:
+    """The static check written out plainly (step loop, every pooled point within reach, no culling, no
+    squared comparison): admissible mask and steps clear per action."""
+    k = N // p.bins
+    r = np.minimum(np.asarray(ranges, dtype=np.float64).reshape(-1, k).min(axis=1), 1e3)
+    ang = -math.pi + INC * (np.arange(N // k) * k + 0.5 * (k - 1))
+    reach = p.robot_radius_m + p.margin_m + 0.8 * p.horizon_s + 0.05
+    near = r < reach
+    px, py = r[near] * np.cos(ang[near]), r[near] * np.sin(ang[near])
+    now = r[near].min() - p.robot_radius_m if near.any() else 1e3
+    thr = min(p.margin_m, now - 0.01)
+    dt = p.horizon_s / p.steps
+    ok = np.ones(len(ACTIONS), bool)
+    steps = np.full(len(ACTIONS), p.steps)
+    for a, (va, wa) in enumerate(ACTIONS):
+        x = y = th = 0.0
+        for s in range(p.steps):
+            t = dt * (s + 1)
+            v = v0 + min(max(va - v0, -p.accel_max_mps2 * t), p.accel_max_mps2 * t)
+            w = w0 + min(max(wa - w0, -p.alpha_max_radps2 * t), p.alpha_max_radps2 * t)
+            mid = th + 0.5 * w * dt
+            th += w * dt
+            x, y = x + v * dt * math.cos(mid), y + v * dt * math.sin(mid)
+            clear = np.hypot(px - x, py - y).min() - p.robot_radius_m if len(px) else 1e3
+            if clear < thr:
+                steps[a] = min(steps[a], s)
+                if t < p.ttc_min_s - 1e-9:
+                    ok[a] = False
+    return ok, steps
+
+
+def test_admissible_matches_a_plain_reference_on_random_scenes() -> None:
+    """The cycle's batched rollouts, exact culls and squared comparisons against the written-out check:
+    random walls and pillars, random measured velocities (robot moving, turning, braking)."""
+    rng = np.random.default_rng(7)
+    params = ShieldParams(track_moving=False)
+    sh = SafetyShield(ACTIONS, params)
+    checked = blocked = 0
+    for _ in range(60):
+        ranges = wall_ahead(rng.uniform(0.3, 2.0)) if rng.random() < 0.5 else np.full(N, np.inf, np.float32)
+        for _ in range(rng.integers(0, 4)):
+            ranges = np.minimum(ranges, disc_ranges(rng.uniform(-1.5, 1.5), rng.uniform(-1.5, 1.5), 0.25))
+        v0, w0 = float(rng.uniform(0.0, 0.9)), float(rng.uniform(-1.5, 1.5))
+        ok, _ = sh.admissible(ranges, -math.pi, INC, v0, w0)
+        ok_ref, steps_ref = reference_static(ranges, v0, w0, params)
+        assert np.array_equal(ok, ok_ref)
+        assert np.array_equal(sh.steps_clear, steps_ref)
+        checked += 1
+        blocked += int((~ok).any())
+    assert checked == 60 and 10 < blocked < 60  # the scenes exercise both outcomes

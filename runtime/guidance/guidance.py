@@ -29,7 +29,12 @@ from typing import Any
 import numpy as np
 
 from hdlrm.runtime.config import GuidanceConfig
-from hdlrm.runtime.guidance.costmap import Costmap, GridGeometry, planning_costmap
+from hdlrm.runtime.guidance.costmap import (
+    Costmap,
+    GridGeometry,
+    planning_costmap,
+    planning_costmap_from_occupied,
+)
 from hdlrm.runtime.guidance.frames import FrameError, FrameTree, Pose2D
 from hdlrm.runtime.guidance.online_map import OnlineMap, OnlineMapConfig
 from hdlrm.runtime.guidance.planner import FieldPlanner, NoPath, segment_free
@@ -264,8 +269,8 @@ class Guidance:
         out: tuple[float, float] = tf.inverse().apply(goal.x, goal.y) if kind == "odom" else tf.apply(goal.x, goal.y)
         return out
 
-    def _from_grid(self, src: str, key: tuple[Any, ...], frame_id: str, data: Callable[[], np.ndarray],
-                   geo: GridGeometry, goal: _Goal, odom: tuple[float, float, float], now: float) -> SubGoal:
+    def _from_grid(self, src: str, key: tuple[Any, ...], frame_id: str, costmap: Callable[[], Costmap],
+                   goal: _Goal, odom: tuple[float, float, float], now: float) -> SubGoal:
         to_frame = self.frames.odom_to(frame_id, now)
         rx, ry = to_frame.apply(odom[0], odom[1])
         gx, gy = self._goal_in(goal, frame_id, now)
@@ -274,14 +279,12 @@ class Guidance:
         if pl is None or self._planner_key != key or stale or not pl.reachable(rx, ry) or self._blocked_ahead(
                 pl, rx, ry):
             t0 = time.perf_counter()
-            c = self.cfg
-            if src == "map" and self._costmap is not None and self._costmap[0] == key[1]:
-                cm = self._costmap[1]  # a static map: inflation and pooling once per map, not per replan
+            if src == "map" and pl is not None and self._planner_key == key and pl.retarget((gx, gy)):
+                # the same static map and goal: the distance field cannot have changed, only the robot
+                # moved; the wave continues from where it stopped if the robot left the computed region
+                pl.extend_to(rx, ry)
             else:
-                cm = planning_costmap(data(), geo, c.robot_radius_m, c.inflation_m, c.plan_resolution_m)
-                if src == "map":
-                    self._costmap = (key[1], cm)
-            pl = FieldPlanner(cm, (gx, gy), start_xy=(rx, ry))
+                pl = FieldPlanner(costmap(), (gx, gy), start_xy=(rx, ry))
             self._timing(self.plan_ms, time.perf_counter() - t0)
             self._planner, self._planner_key, self._planner_t = pl, key, now
             self.replans += 1
@@ -309,15 +312,31 @@ class Guidance:
         info = msg.info
         geo = GridGeometry(info.origin.position.x, info.origin.position.y, float(info.resolution), info.width,
                            info.height)
-        return self._from_grid("map", ("map", seq, goal.seq), msg.header.frame_id, msg.grid, geo, goal, odom, now)
+        c = self.cfg
+
+        def costmap() -> Costmap:
+            if self._costmap is None or self._costmap[0] != seq:  # inflation and pooling once per map
+                self._costmap = (seq, planning_costmap(msg.grid(), geo, c.robot_radius_m, c.inflation_m,
+                                                       c.plan_resolution_m))
+            return self._costmap[1]
+
+        return self._from_grid("map", ("map", seq, goal.seq), msg.header.frame_id, costmap, goal, odom, now)
 
     def _from_online(self, goal: _Goal, odom: tuple[float, float, float], now: float) -> SubGoal | None:
         om = self.online
         if om is None or om.updates == 0:
             return None
         # the key changes only with the goal: the map changes every scan, replanning is periodic / on block
+        c = self.cfg
+
+        def costmap() -> Costmap:
+            # the obstacle mask straight from the log-odds (the cells occupancy() reports >= 65), skipping
+            # the int8 conversion the published map needs
+            return planning_costmap_from_occupied(om.occupied(), om.geometry, c.robot_radius_m, c.inflation_m,
+                                                  c.plan_resolution_m)
+
         return self._from_grid("online", ("online", goal.seq, om.origin.tobytes()), self.frames.odom_frame,
-                               om.occupancy, om.geometry, goal, odom, now)
+                               costmap, goal, odom, now)
 
     # --- status ---------------------------------------------------------------------------------------
     def take_path(self, since_version: int) -> tuple[str, np.ndarray, int] | None:

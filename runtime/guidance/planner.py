@@ -57,6 +57,91 @@ def _padded(cm: Costmap) -> tuple[np.ndarray, int]:
 DELTA = 1.5
 
 
+class Wavefront:
+    """The delta-stepping Dijkstra from one goal cell, resumable: :meth:`run` stops once a given cell's
+    distance is final (plus a margin) and keeps the pending set, so a later :meth:`run` toward another
+    cell continues the same wave instead of starting over (exactly what a fresh run would compute: the
+    state at a stop is an ordinary Dijkstra state). A replan on an unchanged map and goal where only the
+    robot moved costs only the extra distance, usually nothing.
+
+    Distances are the minimum over 8-connected paths of the left-to-right float sum of edge costs
+    ``length x (half cost + half cost)``; that minimum is unique, so the full field is bit-identical to
+    any other exact label-correcting order (the fast simulator's map guidance relies on it)."""
+
+    def __init__(self, cm: Costmap, goal_cell: tuple[int, int], delta: float = DELTA):
+        g = cm.geometry
+        gi, gj = goal_cell
+        if not g.inside(gi, gj):
+            raise NoPath(f"goal cell {goal_cell} is outside the {g.height} x {g.width} grid")
+        if cm.blocked[gi, gj]:
+            raise NoPath(f"goal cell {goal_cell} is blocked on the costmap")
+        self.costmap = cm
+        self.goal_cell = (gi, gj)
+        self.delta = delta
+        self._half, self._stride = _padded(cm)
+        self._offs = np.array([a * self._stride + b for a, b in _OFFS], np.intp)
+        n = self._half.size
+        self._dist = np.full(n, np.inf)
+        self._stamp = np.zeros(n, np.intp)  # scratch for the O(n) de-duplication of the pending set
+        self._arange = np.arange(n, dtype=np.intp)
+        start = (gi + 1) * self._stride + gj + 1
+        self._dist[start] = 0.0
+        self._pending = np.array([start], np.intp)
+        #: every cell with a distance at or below this is final (inf once the wave has run out)
+        self.settled = 0.0
+        self.iterations = 0
+
+    @property
+    def complete(self) -> bool:
+        return self._pending.size == 0
+
+    def distance(self, i: int, j: int) -> float:
+        """Cell (i, j)'s distance so far (final once it is <= :attr:`settled`; inf = not reached yet)."""
+        return float(self._dist[(i + 1) * self._stride + j + 1])
+
+    def run(self, stop_at: tuple[int, int] | None = None, stop_margin: float = 0.0,
+            max_iterations: int = 1_000_000) -> None:
+        """Advance until ``stop_at``'s distance plus ``stop_margin`` is final (None or a cell outside the
+        grid: until the wave has covered everything it can reach)."""
+        g = self.costmap.geometry
+        stop = None if stop_at is None or not g.inside(*stop_at) else \
+            (stop_at[0] + 1) * self._stride + stop_at[1] + 1
+        dist, half, offs, stamp, arange = self._dist, self._half, self._offs, self._stamp, self._arange
+        pending, delta = self._pending, self.delta
+        for _ in range(max_iterations):
+            if pending.size == 0:
+                self.settled = math.inf
+                break
+            dp = dist[pending]
+            lo = float(dp.min())
+            self.settled = lo
+            if stop is not None and dist[stop] + stop_margin <= lo:
+                break
+            sel = dp <= lo + delta
+            front, df = pending[sel], dp[sel]
+            rest = pending[~sel]
+            nb = front[:, None] + offs
+            cand = df[:, None] + _LEN * (half[front][:, None] + half[nb])
+            better = cand < dist[nb]
+            nb, cand = nb[better], cand[better]
+            np.minimum.at(dist, nb, cand)  # duplicates resolved by the ufunc: each cell keeps its best
+            pending = np.concatenate([rest, nb]) if rest.size else nb
+            k = arange[: pending.size]
+            stamp[pending] = k
+            pending = pending[stamp[pending] == k]
+            self.iterations += 1
+        self._pending = pending
+
+    def field(self) -> DistanceField:
+        """The distances so far on the costmap grid; cells not final yet read inf (so a reuse of the
+        field never reads an overestimate)."""
+        h, w = self.costmap.blocked.shape
+        out = self._dist.reshape(h + 2, w + 2)[1:-1, 1:-1].copy()
+        if not self.complete:
+            out[out > self.settled] = np.inf
+        return DistanceField(self.costmap, self.goal_cell, out)
+
+
 def distance_field(cm: Costmap, goal_cell: tuple[int, int], stop_at: tuple[int, int] | None = None,
                    max_iterations: int = 1_000_000, delta: float = DELTA, stop_margin: float = 0.0) -> DistanceField:
     """Distances from every free cell to ``goal_cell`` (delta-stepping over 8-connected cells, exact).
@@ -66,46 +151,9 @@ def distance_field(cm: Costmap, goal_cell: tuple[int, int], stop_at: tuple[int, 
     ``stop_margin`` cost units, so the cells around the robot are final too); cells whose distance is not
     final yet are inf (so a reuse of the field never reads an overestimate).
     """
-    g = cm.geometry
-    gi, gj = goal_cell
-    if not g.inside(gi, gj):
-        raise NoPath(f"goal cell {goal_cell} is outside the {g.height} x {g.width} grid")
-    if cm.blocked[gi, gj]:
-        raise NoPath(f"goal cell {goal_cell} is blocked on the costmap")
-    half, stride = _padded(cm)
-    h, w = cm.blocked.shape
-    offs = np.array([a * stride + b for a, b in _OFFS], np.int64)
-    dist = np.full(half.size, np.inf)
-    stamp = np.zeros(half.size, np.int64)  # scratch for the O(n) de-duplication of the pending set
-    start = (gi + 1) * stride + gj + 1
-    dist[start] = 0.0
-    stop = None if stop_at is None or not g.inside(*stop_at) else (stop_at[0] + 1) * stride + stop_at[1] + 1
-    pending = np.array([start], np.int64)
-    settled_below = np.inf
-    for _ in range(max_iterations):
-        if pending.size == 0:
-            break
-        dp = dist[pending]
-        lo = float(dp.min())
-        if stop is not None and dist[stop] + stop_margin <= lo:
-            settled_below = lo
-            break
-        sel = dp <= lo + delta
-        front, df = pending[sel], dp[sel]
-        rest = pending[~sel]
-        nb = (front[:, None] + offs[None, :]).ravel()
-        cand = (df[:, None] + _LEN[None, :] * (half[front][:, None] + half[nb].reshape(-1, 8))).ravel()
-        better = cand < dist[nb]
-        nb, cand = nb[better], cand[better]
-        np.minimum.at(dist, nb, cand)  # duplicates resolved by the ufunc: each cell keeps its best
-        pending = np.concatenate([rest, nb]) if rest.size else nb
-        k = np.arange(pending.size)
-        stamp[pending] = k
-        pending = pending[stamp[pending] == k]
-    out = dist.reshape(h + 2, w + 2)[1:-1, 1:-1].copy()
-    if math.isfinite(settled_below):
-        out[out > settled_below] = np.inf
-    return DistanceField(cm, (gi, gj), out)
+    wave = Wavefront(cm, goal_cell, delta)
+    wave.run(stop_at, stop_margin, max_iterations)
+    return wave.field()
 
 
 def _entry_cell(field: DistanceField, i: int, j: int, search_cells: int) -> tuple[int, int] | None:
@@ -220,9 +268,11 @@ class FieldPlanner:
                  start_xy: tuple[float, float] | None = None, margin_m: float = 3.0):
         """With ``start_xy`` the field is computed only until the robot's distance (plus ``margin_m`` of
         path) is final: the robot drives toward smaller distances, and if it strays beyond the computed
-        region :meth:`reachable` turns False, which the caller answers with a replan."""
+        region :meth:`reachable` turns False, which the caller answers with :meth:`extend_to` (same map
+        and goal: the wave continues from where it stopped) or a new planner (the map changed)."""
         g = cm.geometry
         gi, gj = g.cell_of(*goal_xy)
+        self._goal_request_cell = (gi, gj)
         if not g.inside(gi, gj):
             raise NoPath(f"goal ({goal_xy[0]:.2f}, {goal_xy[1]:.2f}) is outside the map")
         if cm.blocked[gi, gj]:
@@ -232,11 +282,52 @@ class FieldPlanner:
             gi, gj = cell
         self.costmap = cm
         self.goal = (float(goal_xy[0]), float(goal_xy[1]))
-        stop = None if start_xy is None else g.cell_of(*start_xy)
-        if stop is not None and not g.inside(*stop):
-            stop = None
-        self.field = distance_field(cm, (gi, gj), stop_at=stop, stop_margin=margin_m / g.resolution)
+        self.margin_cells = margin_m / g.resolution
+        self._snap_cells = max(1, int(round(snap_m / g.resolution)))
+        self._wave = Wavefront(cm, (gi, gj))
+        self._wave.run(self._stop_cell(start_xy), self.margin_cells)
+        self.field = self._wave.field()
         self._vis = cm.occupied if cm.occupied is not None else cm.blocked
+
+    def _stop_cell(self, xy: tuple[float, float] | None) -> tuple[int, int] | None:
+        """The cell whose final distance ends the wave: the robot's, or, when that is blocked (the robot
+        grazes an inflated wall), the nearest free cell within the snap distance (the wave would otherwise
+        run over the whole map waiting for a blocked cell); None = the whole reachable map."""
+        if xy is None:
+            return None
+        g = self.costmap.geometry
+        i, j = g.cell_of(*xy)
+        if not g.inside(i, j):
+            return None
+        if not self.costmap.blocked[i, j]:
+            return (i, j)
+        return nearest_free(self.costmap, i, j, self._snap_cells)
+
+    def retarget(self, goal_xy: tuple[float, float]) -> bool:
+        """Take ``goal_xy`` as the goal if it lies in the same cell as the one this field was built for
+        (a goal re-expressed through a slowly drifting map -> odom): the field is the same, only the path's
+        last point moves. False = a different cell, a new planner is needed."""
+        if self.costmap.geometry.cell_of(*goal_xy) != self._goal_request_cell:
+            return False
+        self.goal = (float(goal_xy[0]), float(goal_xy[1]))
+        return True
+
+    @property
+    def complete(self) -> bool:
+        """Does the field cover every cell the goal can be reached from (no stop, or extended to it)?"""
+        return self._wave.complete
+
+    def extend_to(self, x: float, y: float) -> bool:
+        """Continue the wave until the robot at (x, y) (plus the margin) is covered; the map and goal are
+        unchanged, so this is what a fresh planner would compute, minus the work already done. Returns
+        whether the field grew."""
+        cell = self._stop_cell((x, y))
+        wave = self._wave
+        if wave.complete or (cell is not None and wave.distance(*cell) + self.margin_cells <= wave.settled):
+            return False
+        wave.run(cell, self.margin_cells)
+        self.field = wave.field()
+        return True
 
     def path_from(self, x: float, y: float, max_length_m: float = math.inf) -> np.ndarray:
         """(K, 2) from (x, y) toward the goal; ends exactly at the goal when the whole path fits."""

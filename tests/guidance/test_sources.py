@@ -340,3 +340,22 @@ def test_static_map_costmap_is_built_once_per_map() -> None:
     g.on_map(cdr(grid_with_wall("map")), t=1.0)  # a new map message: a new costmap
     g.step(now=1.1)
     assert g.replans == 3 and g._costmap is not first
+
+
+def test_static_map_replans_reuse_the_field_while_the_goal_stays() -> None:
+    g, ft = engine(lookahead_m=1.5, replan_period_s=0.5)
+    ft.on_tf(cdr(tf_msg("map", "odom", 0.0, 0.0, 0.0)), t=0.0, static=True)
+    g.on_map(cdr(grid_with_wall("map")), t=0.0)
+    g.set_goal("map", 5.5, 0.0)
+    g.set_pose(1.0, 0.0, 0.0)
+    first = g.step(now=0.0)
+    planner = g._planner
+    assert first is not None and planner is not None and not planner.complete  # stopped past the robot
+    g.set_pose(-2.5, -3.5, 0.0)  # the robot is pushed far back, off the computed region
+    sg = g.step(now=1.0)  # periodic replan: the same field, grown to the robot
+    assert g.replans == 2 and g._planner is planner and planner.reachable(-2.5, -3.5)
+    assert sg is not None and sg.source == "map" and g.path is not None
+    assert g.path[1][0] == pytest.approx((-2.5, -3.5)) and g.path[1][-1] == pytest.approx((5.5, 0.0))
+    g.set_goal("map", -2.0, 3.0)  # a new goal: a new field
+    g.step(now=1.1)
+    assert g.replans == 3 and g._planner is not planner

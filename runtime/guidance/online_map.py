@@ -50,6 +50,7 @@ class OnlineMap:
         self.updates = 0
         self.version = 0  # bumped on every update (the planner replans on a newer map)
         self._steps: np.ndarray = np.zeros(0)
+        self._buf: np.ndarray = np.zeros((2, 0, 0))  # scratch for the free-ray sample coordinates
 
     @property
     def geometry(self) -> GridGeometry:
@@ -116,22 +117,45 @@ class OnlineMap:
             self._steps = (np.arange(ns) + 0.5) * step
         t = self._steps[None, :]
         keep = t < free_len[:, None]
-        fx = (x + cs[:, None] * t)[keep]
-        fy = (y + sn[:, None] * t)[keep]
+        # the (beams x samples) sample coordinates in reused buffers (no fresh 350 kB arrays per scan)
+        if self._buf.shape != (2, r.size, ns):
+            self._buf = np.empty((2, r.size, ns))
+        bx, by = self._buf[0], self._buf[1]
+        np.multiply(cs[:, None], t, out=bx)
+        np.add(bx, x, out=bx)
+        np.multiply(sn[:, None], t, out=by)
+        np.add(by, y, out=by)
+        n, res = self.n, self.res
+        ox, oy = float(self.origin[0]), float(self.origin[1])
+        uj = (bx[keep] - ox) / res
+        ui = (by[keep] - oy) / res
+        # every free sample lies within free_range_m of the robot: when that square (plus a cell) is inside
+        # the grid, no per-sample bounds test is needed; for u >= 0 truncation is floor
+        reach = c.free_range_m / res
+        rj, ri = (x - ox) / res, (y - oy) / res
+        if rj - reach >= 1 and rj + reach <= n - 1 and ri - reach >= 1 and ri + reach <= n - 1:
+            idx = ui.astype(np.int64) * n + uj.astype(np.int64)
+        else:
+            ok = (ui >= 0) & (ui < n) & (uj >= 0) & (uj < n)
+            idx = ui[ok].astype(np.int64) * n + uj[ok].astype(np.int64)
         lo = self.logodds
-        n = self.n
-        fj = np.floor((fx - self.origin[0]) / self.res).astype(np.int64)
-        fi = np.floor((fy - self.origin[1]) / self.res).astype(np.int64)
-        ok = (fi >= 0) & (fi < n) & (fj >= 0) & (fj < n)
         flat = lo.ravel()
-        flat[fi[ok] * n + fj[ok]] += np.float32(c.miss)
+        flat[idx] += np.float32(c.miss)
         hx, hy = x + cs[hit] * r[hit], y + sn[hit] * r[hit]
-        hj = np.floor((hx - self.origin[0]) / self.res).astype(np.int64)
-        hi = np.floor((hy - self.origin[1]) / self.res).astype(np.int64)
+        hj = np.floor((hx - ox) / res).astype(np.int64)
+        hi = np.floor((hy - oy) / res).astype(np.int64)
         ok = (hi >= 0) & (hi < n) & (hj >= 0) & (hj < n)
-        idx = hi[ok] * n + hj[ok]
-        flat[idx] += np.float32(c.hit)
-        np.clip(lo, c.clamp_min, c.clamp_max, out=lo)
+        hi, hj = hi[ok], hj[ok]
+        flat[hi * n + hj] += np.float32(c.hit)
+        # clamp only the window the scan touched (the rest is unchanged and already within the clamp)
+        i0, i1 = max(0, int(math.floor(ri - reach)) - 1), min(n, int(math.floor(ri + reach)) + 2)
+        j0, j1 = max(0, int(math.floor(rj - reach)) - 1), min(n, int(math.floor(rj + reach)) + 2)
+        if hi.size:
+            i0, i1 = min(i0, int(hi.min())), max(i1, int(hi.max()) + 1)
+            j0, j1 = min(j0, int(hj.min())), max(j1, int(hj.max()) + 1)
+        if i0 < i1 and j0 < j1:
+            win = lo[i0:i1, j0:j1]
+            np.clip(win, c.clamp_min, c.clamp_max, out=win)
         self.updates += 1
         self.version += 1
 

@@ -97,9 +97,20 @@ def squared_obstacle_distance(occupied: np.ndarray, max_cells: float) -> np.ndar
     shifted minima): 4 r whole-grid operations on uint16 instead of one per offset of the disc (~ pi r^2),
     which is what made a 40 x 40 m costmap cost ~10 ms."""
     occ = np.asarray(occupied, bool)
-    h, w = occ.shape
     r, s, _ = _distance_table(max_cells)
     dtype = np.uint16 if s + r * r < np.iinfo(np.uint16).max else np.int64
+    rows, cols = np.flatnonzero(occ.any(axis=1)), np.flatnonzero(occ.any(axis=0))
+    if rows.size == 0:
+        return np.full(occ.shape, s, dtype)
+    # only the obstacles' bounding box grown by r can be within reach of one (an online map is mostly
+    # unknown space early on); the rest reads the sentinel
+    i0, i1 = max(0, int(rows[0]) - r), min(occ.shape[0], int(rows[-1]) + r + 1)
+    j0, j1 = max(0, int(cols[0]) - r), min(occ.shape[1], int(cols[-1]) + r + 1)
+    if (i0, j0) != (0, 0) or (i1, j1) != occ.shape:
+        out = np.full(occ.shape, s, dtype)
+        out[i0:i1, j0:j1] = squared_obstacle_distance(occ[i0:i1, j0:j1], max_cells)
+        return out
+    h, w = occ.shape
     row = np.full((h, w), s, dtype)
     for k in range(min(r, w - 1), 0, -1):  # far to near: a nearer obstacle in the row overwrites
         kk = dtype(k * k)

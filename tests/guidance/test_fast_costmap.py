@@ -41,6 +41,11 @@ def test_separable_distance_equals_the_per_offset_one(max_cells: float, shape: t
     for density in (0.0, 0.01, 0.1, 0.6):
         occ = rng.random(shape) < density
         np.testing.assert_array_equal(obstacle_distance(occ, max_cells), per_offset_distance(occ, max_cells))
+        # obstacles in one patch only (an online map early on: the bounding-box shortcut)
+        patch = np.zeros(shape, bool)
+        h, w = shape
+        patch[h // 3: h // 3 + 4, w // 2: w // 2 + 5] = occ[h // 3: h // 3 + 4, w // 2: w // 2 + 5] | (density == 0.6)
+        np.testing.assert_array_equal(obstacle_distance(patch, max_cells), per_offset_distance(patch, max_cells))
 
 
 @pytest.mark.parametrize("res, plan_res", [(0.1, 0.2), (0.1, 0.3), (0.05, 0.2), (0.1, 0.0), (0.1, 0.1)])

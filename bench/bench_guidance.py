@@ -3,10 +3,14 @@
 scan -> CAN latency with and without the guidance thread running beside it.
 
 1. ``replan``: a 40 x 40 m indoor map at 0.1 m (a 4 x 4 grid of rooms with doors, clutter), ``--plans``
-   random start / goal pairs. Timed per plan: the replan the guidance thread does on a changed map
-   (inflation + max-pool to the planning resolution + distance field until the robot's cell is final + 3 m),
-   the static-map case (that field only, the costmap cached), the field over the whole map, and the
-   per-tick sub-goal (a short descent + line-of-sight check).
+   random start / goal pairs, planned at 0.2 m (the 0.1 m map max-pooled, as the runtime does). Timed per
+   plan: the replan on a changed map (inflation + pooling + distance field until the robot's cell is final
+   + 3 m; what the online map's replan costs), a new goal on a static map (that field only, the costmap
+   cached), the periodic replan on the unchanged static map after the robot drove 1 m (the field reused:
+   goal re-check, wave extended if needed, full path re-extracted), the wave grown after the robot is pushed
+   3 m off, the field over the whole map (the simulator, once per episode), and the per-tick sub-goal (a
+   short descent + line-of-sight check). Each with wall and thread CPU time (the difference is preemption
+   on a shared machine).
 2. ``map_update``: ``OnlineMap.update`` of a 720-beam scan of that map from random free poses (40 x 40 m at 0.1 m).
 3. ``loop``: the real ControlLoop with ``--model`` (default deploy/policy.onnx) paced at 30 Hz for
    ``--loop-s`` seconds, once alone and once with a guidance thread (static map on ``map`` plus the online
@@ -88,37 +92,68 @@ def free_point(rng: np.random.Generator, occ: np.ndarray, clearance_cells: int =
             return float(x), float(y)
 
 
+class Timer:
+    """Wall (perf_counter) and this thread's CPU time (thread_time) of each timed call: on the shared
+    machine the difference is time spent preempted or waiting, the CPU time is the work itself."""
+
+    def __init__(self) -> None:
+        self.wall: list[float] = []
+        self.cpu: list[float] = []
+        self._w = self._c = 0.0
+
+    def __enter__(self) -> Timer:
+        self._w, self._c = time.perf_counter(), time.thread_time()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.wall.append((time.perf_counter() - self._w) * 1e3)
+        self.cpu.append((time.thread_time() - self._c) * 1e3)
+
+    def summary(self) -> dict:
+        return {**pct(self.wall), "cpu": {k: v for k, v in pct(self.cpu).items() if k != "n"}}
+
+
 def bench_replan(rng: np.random.Generator, occ: np.ndarray, n: int) -> dict:
-    full, field_only, whole, sub = [], [], [], []
+    """Fresh plans for random start / goal pairs (a new goal, or the online map's replan on a changed map),
+    and the periodic replan on an unchanged static map after the robot moved (same goal: the field is
+    reused, grown if the robot left the computed region)."""
+    full, field_only, whole, sub, same_goal, jump = Timer(), Timer(), Timer(), Timer(), Timer(), Timer()
     cm = planning_costmap(occ, GEO, 0.22, 0.6, 0.2)
     nopath = 0
     for _ in range(n):
         s, g = free_point(rng, occ), free_point(rng, occ)
-        t0 = time.perf_counter()
-        cm2 = planning_costmap(occ, GEO, 0.22, 0.6, 0.2)
         try:
-            FieldPlanner(cm2, g, start_xy=s)
+            with full:  # a changed map: inflation + pooling + the field until the robot's cell (+ 3 m)
+                FieldPlanner(planning_costmap(occ, GEO, 0.22, 0.6, 0.2), g, start_xy=s)
         except NoPath:
             nopath += 1
+            full.wall.pop(), full.cpu.pop()
             continue
-        t1 = time.perf_counter()
-        fp = FieldPlanner(cm, g, start_xy=s)
-        t2 = time.perf_counter()
-        try:
-            fp.subgoal(*s, 1.5)
-        except NoPath:
-            nopath += 1
-        t3 = time.perf_counter()
-        FieldPlanner(cm, g)
-        t4 = time.perf_counter()
-        full.append((t1 - t0) * 1e3)
-        field_only.append((t2 - t1) * 1e3)
-        sub.append((t3 - t2) * 1e3)
-        whole.append((t4 - t3) * 1e3)
-    return {"grid": f"{GEO.width} x {GEO.height} at {RES} m (40 x 40 m), planning at 0.2 m",
-            "replan_with_costmap": pct(full), "replan_static_costmap": pct(field_only),
-            "whole_map_field": pct(whole), "subgoal": pct(sub),
-            "no_path": nopath}
+        with field_only:  # a new goal on a static map (costmap cached)
+            fp = FieldPlanner(cm, g, start_xy=s)
+        with sub:
+            try:
+                fp.subgoal(*s, 1.5)
+            except NoPath:
+                nopath += 1
+        with whole:  # the simulator's once-per-episode field over the whole map
+            FieldPlanner(cm, g)
+        # the robot drives 1 m along its path, then the periodic replan (what Guidance does every 1 s)
+        path = fp.path_from(*s, 1.0)
+        x, y = (float(v) for v in path[-1])
+        with same_goal:
+            fp.retarget(g)
+            fp.extend_to(x, y)
+            fp.path_from(x, y)
+        # the robot is pushed 3 m off (worst case for the reuse: the wave must grow to reach it)
+        ang = float(rng.uniform(-math.pi, math.pi))
+        x2, y2 = x + 3.0 * math.cos(ang), y + 3.0 * math.sin(ang)
+        with jump:
+            fp.extend_to(x2, y2)
+    return {"grid": f"{GEO.width} x {GEO.height} at {RES} m (40 x 40 m), planning at 0.2 m (max-pooled)",
+            "replan_with_costmap": full.summary(), "replan_static_costmap": field_only.summary(),
+            "replan_same_goal_robot_moved_1m": same_goal.summary(), "extend_robot_pushed_3m": jump.summary(),
+            "whole_map_field": whole.summary(), "subgoal": sub.summary(), "no_path": nopath}
 
 
 def cast_scan(occ: np.ndarray, x: float, y: float, yaw: float, beams: int = 720, rmax: float = 10.0) -> np.ndarray:
@@ -138,13 +173,12 @@ def bench_map_update(rng: np.random.Generator, occ: np.ndarray, n: int) -> dict:
     om = OnlineMap(OnlineMapConfig(size_m=SIZE, resolution_m=RES))
     scans = [(free_point(rng, occ), float(rng.uniform(-math.pi, math.pi))) for _ in range(32)]
     ranges = [cast_scan(occ, p[0], p[1], yaw) for p, yaw in scans]
-    times = []
+    timer = Timer()
     for k in range(n):
         (x, y), yaw = scans[k % len(scans)]
-        t0 = time.perf_counter()
-        om.update(x, y, yaw, ranges[k % len(scans)], -math.pi, 2 * math.pi / 720, 0.1, 10.0)
-        times.append((time.perf_counter() - t0) * 1e3)
-    return {"grid": f"{om.n} x {om.n} at {RES} m", "beams": 720, "update": pct(times)}
+        with timer:
+            om.update(x, y, yaw, ranges[k % len(scans)], -math.pi, 2 * math.pi / 720, 0.1, 10.0)
+    return {"grid": f"{om.n} x {om.n} at {RES} m", "beams": 720, "update": timer.summary()}
 
 
 def bench_loop(policy: OnnxPolicy, seconds: float, occ: np.ndarray, with_guidance: bool,

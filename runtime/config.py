@@ -232,6 +232,28 @@ class ShieldConfig:
 
 
 @dataclass
+class SmootherConfig:
+    """Velocity smoother (runtime/control/velocity_smoother.py): the commanded (v, omega) changes by at most
+    the acceleration limits per control period. Stops (estop, stale data, stall, collision guard, ...)
+    bypass it and go to zero at once. Counted in status.smoother (limited_cycles)."""
+
+    #: Limit the commanded acceleration (false: the policy's command goes out as chosen).
+    enabled: bool = True
+    #: Limits (m/s², rad/s²); 0 = the robot description's max_linear_accel_m_s2 / max_angular_accel_rad_s2.
+    #: Lower values are gentler; values above the robot's are refused (the robot's limits are the hard ones).
+    max_linear_accel_m_s2: float = _ranged(0.0, 0.0, 50.0)
+    max_angular_accel_rad_s2: float = _ranged(0.0, 0.0, 200.0)
+    #: Limit slowing down as well (the fast simulator the policy was trained in does). false: a command
+    #: toward zero in the same direction passes at once; speeding up and reversing stay limited.
+    limit_deceleration: bool = True
+
+    def limits(self, robot: RobotDescription) -> tuple[float, float]:
+        """(linear, angular) acceleration limits in force: the configured ones, or the robot's."""
+        return (self.max_linear_accel_m_s2 or robot.max_linear_accel_m_s2,
+                self.max_angular_accel_rad_s2 or robot.max_angular_accel_rad_s2)
+
+
+@dataclass
 class GuidanceConfig:
     """Sub-goals along a global path (docs/guidance.md). Sources, first available wins: a nav_msgs/Path
     on topics.plan, our planner on a nav_msgs/OccupancyGrid on topics.map, an online map from the scans."""
@@ -350,6 +372,7 @@ class RuntimeConfig:
     control: ControlConfig = field(default_factory=ControlConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     shield: ShieldConfig = field(default_factory=ShieldConfig)
+    smoother: SmootherConfig = field(default_factory=SmootherConfig)
     record: RecordConfig = field(default_factory=RecordConfig)
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     inputs: InputsConfig = field(default_factory=InputsConfig)
@@ -376,6 +399,14 @@ class RuntimeConfig:
             raise ConfigError(f"shield.ttc_min_s / ttc_moving_min_s must not exceed shield.horizon_s ({sh.horizon_s})")
         if sh.min_speed_mps >= sh.max_speed_mps:
             raise ConfigError("shield.min_speed_mps must be below shield.max_speed_mps")
+        sm, rb = self.smoother, self.robot
+        for key, value, robot_key, robot_value in (
+                ("max_linear_accel_m_s2", sm.max_linear_accel_m_s2, "max_linear_accel_m_s2", rb.max_linear_accel_m_s2),
+                ("max_angular_accel_rad_s2", sm.max_angular_accel_rad_s2, "max_angular_accel_rad_s2",
+                 rb.max_angular_accel_rad_s2)):
+            if value > robot_value + 1e-12:
+                raise ConfigError(f"smoother.{key} = {value:g} exceeds the robot's {robot_key} {robot_value:g} "
+                                  "(0 = the robot's)")
         _choice("can.require_hw_watchdog", c.require_hw_watchdog, ("auto", "on", "off"))
         if 0 < c.bitrate < 10000:
             raise ConfigError(

@@ -36,9 +36,17 @@ from hdlrm.runtime.contract.observation import (
 )
 from hdlrm.runtime.control.estop import is_strict_release
 from hdlrm.runtime.control.estop_authority import EstopAuthority
-from hdlrm.runtime.control.safety import CollisionGuard, SafetyMonitor, StopReason, apply_stops, is_stale
+from hdlrm.runtime.control.safety import (
+    LINEAR_ONLY,
+    CollisionGuard,
+    SafetyMonitor,
+    StopReason,
+    apply_stops,
+    is_stale,
+)
 from hdlrm.runtime.control.shield import OBS_TIME, QPolicy, ShieldedPolicy, params_from_config
 from hdlrm.runtime.control.status import LatencyStats, Lifecycle, StatusKey
+from hdlrm.runtime.control.velocity_smoother import VelocitySmoother
 from hdlrm.runtime.drivers.base import MotorDriver
 from hdlrm.runtime.guidance.frames import FrameError, FrameTree
 from hdlrm.runtime.guidance.guidance import Guidance
@@ -65,6 +73,7 @@ class CycleResult:
     latency_s: float = math.nan
     deadline_miss: bool = False
     sent: bool = False
+    smoothed: bool = False  # the velocity smoother changed the command (acceleration limit)
 
 
 @dataclass
@@ -187,6 +196,10 @@ class ControlLoop:
         self.images: dict[str, tuple[np.ndarray, float]] = {}
         self.last: CycleResult | None = None
         self.deadline_stop = False
+        #: acceleration limits on the command ([smoother]); stops bypass it (runtime/control/velocity_smoother.py)
+        lin, ang = cfg.smoother.limits(cfg.robot)
+        self.smoother = VelocitySmoother(lin, ang, self.period_s, enabled=cfg.smoother.enabled,
+                                         limit_deceleration=cfg.smoother.limit_deceleration)
         self.started_t: float | None = None
         self.state = Lifecycle.CREATED
         self._zero_sent_for_stale = False
@@ -234,6 +247,8 @@ class ControlLoop:
                 return
             self.state = Lifecycle.SHUTDOWN
             self.safety.update([reason], self.clock())
+            with self._state_lock:
+                self.smoother.stop(self.clock())
             try:
                 self.motors.command(0.0, 0.0)
             finally:
@@ -539,6 +554,7 @@ class ControlLoop:
             self.motors.command(0.0, 0.0)
         reasons = sorted({reason, *more, StopReason.ESTOP} if self.estop_active else {reason, *more})
         with self._state_lock:
+            self.smoother.stop(now)  # zero at once; the next command ramps up from rest
             self.safety.update(reasons, now)
             self.last = CycleResult(now, -1, 0.0, 0.0, 0.0, 0.0, reasons, sent=True)
         if self.publish_cmd_vel is not None:
@@ -704,11 +720,26 @@ class ControlLoop:
             action = -1 if act.index is None else int(act.index[0])
             v_pol, w_pol = float(act.v[0]), float(act.omega[0])
             verdict = self.guard.check(cleaned, scan.angle_min, scan.angle_increment, v_pol)
-            if verdict.blocked:  # an obstacle, or an invalid beam, in the direction of travel
+            blocked, invalid_share = verdict.blocked, verdict.invalid_share
+            # the smoother may still be moving the other way (slowing from forward while the policy turns in
+            # place or reverses): that direction of travel is guarded too
+            with self._state_lock:
+                v_next = self.smoother.propose(v_pol, w_pol, now).v
+            if v_next != 0.0 and math.copysign(1.0, v_next) != (math.copysign(1.0, v_pol) if v_pol else 0.0):
+                still = self.guard.check(cleaned, scan.angle_min, scan.angle_increment, v_next)
+                blocked, invalid_share = blocked or still.blocked, max(invalid_share, still.invalid_share)
+            if blocked:  # an obstacle, or an invalid beam, in the direction of travel
                 reasons.append(StopReason.COLLISION_GUARD)
-            if verdict.invalid_share > self.inputs.cone_max_invalid_fraction:
+            if invalid_share > self.inputs.cone_max_invalid_fraction:
                 reasons.append(StopReason.INVALID_SCAN)
         v, w = apply_stops(v_pol, w_pol, reasons)
+        smoothed = False
+        with self._state_lock:  # stops bypass the smoother: zero at once (v only, for a linear-only stop)
+            if any(r not in LINEAR_ONLY for r in reasons):
+                self.smoother.stop(now)
+            else:
+                cmd = self.smoother.command(v, w, now, stop_linear=bool(reasons))
+                v, w, smoothed = cmd.v, cmd.omega, cmd.limited
         if self.estop_active and self.estop_by_odrive:
             sent = True  # axes are held by Estop frames (tick repeats them); no Set_Input_Vel
         else:
@@ -722,10 +753,12 @@ class ControlLoop:
                 self.motors.command(0.0, 0.0)
                 v, w = 0.0, 0.0
                 reasons.append(StopReason.DEADLINE)
+                with self._state_lock:
+                    self.smoother.stop(now)
             self.deadline_stop = True
         elif not miss:
             self.deadline_stop = False
-        res = CycleResult(now, action, v_pol, w_pol, v, w, reasons, latency, miss, sent)
+        res = CycleResult(now, action, v_pol, w_pol, v, w, reasons, latency, miss, sent, smoothed)
         with self._state_lock:
             self.safety.update(reasons, now)
             self.last = res
@@ -788,6 +821,7 @@ class ControlLoop:
                 StatusKey.SHIELD_OVERRIDES: 0 if self.shield is None else self.shield.overrides,
                 StatusKey.SHIELD: {"enabled": self.shield is not None,
                            **({} if self.shield is None else self.shield.stats())},
+                StatusKey.SMOOTHER: self.smoother.stats(),
                 StatusKey.LAST_SAFETY_STOP: None
                 if self.safety.last_reason is None
                 else {"reason": self.safety.last_reason, "age_s": round(now - (self.safety.last_t or now), 3)},

@@ -49,6 +49,7 @@ class StatusKey(StrEnum):
     SAFETY_STOPS = "safety_stops"
     SHIELD_OVERRIDES = "shield_overrides"
     SHIELD = "shield"
+    SMOOTHER = "smoother"
     LAST_SAFETY_STOP = "last_safety_stop"
     CAN = "can"
     # added by the node (runtime/node.py) when it publishes
@@ -97,6 +98,9 @@ FIELD_MEANINGS: dict[StatusKey, str] = {
     StatusKey.SAFETY_STOPS: "per stop reason, how many times it started a stop",
     StatusKey.SHIELD_OVERRIDES: "cycles in which the safety shield replaced the policy's choice",
     StatusKey.SHIELD: "`enabled` and the shield's counters (docs/shield.md)",
+    StatusKey.SMOOTHER: "velocity smoother ([smoother]): `enabled`, the acceleration limits in force, "
+    "`limit_deceleration`, `limited` (whether it changed the last cycle's command), `limited_cycles` (since "
+    "start), `bypassed_stops` (stops that found it moving and went to zero at once)",
     StatusKey.LAST_SAFETY_STOP: "the last stop's `reason` and `age_s`, or `null`",
     StatusKey.CAN: "motor driver health: bus state, errors, reopens, per-wheel heartbeat age, axis state and "
     "error, the hardware watchdog's configuration",

@@ -178,6 +178,8 @@ def replay_config(metadata: dict[str, str]) -> RuntimeConfig:
     d.get("zenoh", {})["config_file"] = ""
     d.get("can", {})["log_file"] = ""
     d.get("record", {})["path"] = ""
+    # a recording from before the velocity smoother existed was made without one: replay it so
+    d.setdefault("smoother", {"enabled": False})
     try:
         return config_from_dict(_known(d, dataclasses.asdict(RuntimeConfig())))
     except HdlrmError as e:

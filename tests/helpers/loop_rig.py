@@ -103,13 +103,19 @@ class Rig:
 
 
 def make_rig(tmp_path, cfg: RuntimeConfig | None = None, prefer=(0.4, 0.0), meta=None, arch="fixed",
-             policy=None) -> Rig:
-    """A started loop on fake ODrives; ``policy``: any Policy (default: a generated ONNX model)."""
+             policy=None, smoother: bool | None = False) -> Rig:
+    """A started loop on fake ODrives; ``policy``: any Policy (default: a generated ONNX model).
+
+    ``smoother``: the velocity smoother is off by default here, because the rig's tests check rules on the
+    command as the policy chose it (0.4 m/s in the first cycle); None = as ``cfg`` says. Its own tests are
+    tests/runtime/test_velocity_smoother.py."""
     if policy is None:
         meta = meta or default_metadata()
         path = write_policy(tmp_path / "policy.onnx", meta, arch, prefer=action_index(meta, *prefer))
         policy = OnnxPolicy(path)
     cfg = cfg or RuntimeConfig()
+    if smoother is not None:
+        cfg.smoother.enabled = smoother
     cfg.can.channel = fresh_channel("loop")
     nodes = FakeODrives(cfg.can.channel, (cfg.robot.left.node_id, cfg.robot.right.node_id))
     clock = FakeClock()

@@ -86,7 +86,10 @@ class RunningRuntime:
         assert not self.thread.is_alive(), "runtime did not stop"
 
 
-def start_runtime(tmp_path, cfg: RuntimeConfig) -> RunningRuntime:
+def start_runtime(tmp_path, cfg: RuntimeConfig, smoother: bool | None = False) -> RunningRuntime:
+    """``smoother``: off by default (the tests watch for the policy's 0.4 m/s at once); None = as ``cfg`` says."""
+    if smoother is not None:
+        cfg.smoother.enabled = smoother
     meta = default_metadata()
     policy = OnnxPolicy(write_policy(tmp_path / "p.onnx", meta, prefer=action_index(meta, 0.4, 0.0)))
     cfg.can.channel = fresh_channel("sec")

@@ -88,7 +88,12 @@ def test_zenoh_runtime_end_to_end(tmp_path, key_style):
         try:
             feeding.set()
             goal_pub.put(goal_msg(5.0, 0.0))
+            # the shipped default smooths: 0.1 m/s more per 0.1 s control period (1 m/s^2), so the first
+            # commands ramp up and the policy's 0.4 m/s is reached a few periods later
             assert wait_until(lambda: (nodes.process(), nodes.axes[0].input_vel)[1], 10.0)
+            assert 0 < nodes.axes[0].input_vel < expected
+            at_speed = pytest.approx(expected, rel=1e-6)
+            assert wait_until(lambda: (nodes.process(), nodes.axes[0].input_vel == at_speed)[1])
             assert nodes.axes[0].input_vel == pytest.approx(expected, rel=1e-6)
             assert nodes.axes[1].input_vel == pytest.approx(-expected, rel=1e-6)
             assert nodes.axes[0].state == od.AxisState.CLOSED_LOOP_CONTROL

@@ -235,8 +235,15 @@ class ControlLoop:
         if self.meta.image is not None:
             im = self.meta.image
             img = np.zeros((im.channels, im.height, im.width), dtype=np.float32)
+        shield_counters = None if self.shield is None else (
+            self.shield.decisions, self.shield.overrides, self.shield.fallbacks)
         self.policy.act(observations(stack, st, img, cleaned, spec.angle_min, inc, spec.range_min, spec.range_max,
                                      (0.0, 0.0, 0.0), (0.0, 0.0), (1.0, 0.0)))
+        if self.shield is not None and shield_counters is not None:
+            # the synthetic scan is not a decision: status counts real cycles only, and the obstacle
+            # tracker must not carry the synthetic scan's segments into the first real one
+            self.shield.decisions, self.shield.overrides, self.shield.fallbacks = shield_counters
+            self.shield.reset_tracks()
         self.guard.blocked(cleaned, spec.angle_min, inc, 0.1)
         self.latency.summary()
 

@@ -166,7 +166,7 @@ def test_control_loop_drives_through_the_shield_and_counts_overrides(tmp_path) -
             st = rig.loop.status()
             if enabled:
                 assert blocked.v_policy < 0.8 and st["shield_overrides"] >= 1
-                assert st["shield"]["enabled"] and st["shield"]["decisions"] == 3  # warm-up + 2 scans
+                assert st["shield"]["enabled"] and st["shield"]["decisions"] == 2  # 2 scans (warm-up not counted)
             else:
                 assert blocked.v_policy == 0.8 and st["shield_overrides"] == 0 and not st["shield"]["enabled"]
         finally:

@@ -28,6 +28,8 @@ from __future__ import annotations
 import re
 import threading
 from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import StrEnum
 
 from hdlrm.runtime.contract.errors import ConfigError
 
@@ -49,6 +51,30 @@ def check_release_sources(key: str, entries: Sequence[str]) -> None:
 
 def _name(source: str | None) -> str:
     return source or "an unidentified source"
+
+
+class ReleaseVerdict(StrEnum):
+    """What a valid ``false`` did: cleared the estop, released one of several holders, or was refused."""
+
+    CLEARED = "cleared"
+    STILL_HELD = "still_held"  # a holder released; others still hold it (not a refusal)
+    REFUSED = "refused"  # the source may not release it (counted as a rejection)
+
+
+@dataclass(frozen=True)
+class ReleaseResult:
+    """:meth:`EstopAuthority.release`'s answer: the verdict and, unless cleared, why (one line)."""
+
+    verdict: ReleaseVerdict
+    why: str | None = None
+
+    @property
+    def cleared(self) -> bool:
+        return self.verdict is ReleaseVerdict.CLEARED
+
+    @property
+    def refused(self) -> bool:
+        return self.verdict is ReleaseVerdict.REFUSED
 
 
 class EstopAuthority:
@@ -81,21 +107,22 @@ class EstopAuthority:
             if source not in self._holders:
                 self._holders.append(source)
 
-    def release(self, source: str | None) -> tuple[bool, str | None]:
-        """A valid ``false`` from ``source``: (the estop clears now, why not). ``why`` starting with
-        "release ignored" is a refusal (to be counted); otherwise it is a partial release by one holder."""
+    def release(self, source: str | None) -> ReleaseResult:
+        """A valid ``false`` from ``source``: cleared, still held by others (a partial release by one
+        holder), or refused (to be counted)."""
         with self._lock:
             if self.any or (source is not None and source in self.listed):
                 self._holders.clear()
-                return True, None
+                return ReleaseResult(ReleaseVerdict.CLEARED)
             if self.same_source and source in self._holders:
                 self._holders.remove(source)
                 if not self._holders:
-                    return True, None
+                    return ReleaseResult(ReleaseVerdict.CLEARED)
                 others = ", ".join(_name(h) for h in self._holders)
-                return False, f"released by {_name(source)}; still held by {others}"
+                return ReleaseResult(ReleaseVerdict.STILL_HELD, f"released by {_name(source)}; still held by {others}")
             holders = ", ".join(_name(h) for h in self._holders) or "nobody"
-        return False, f"release ignored: from {_name(source)}, held by {holders}, not allowed"
+        return ReleaseResult(ReleaseVerdict.REFUSED,
+                             f"release ignored: from {_name(source)}, held by {holders}, not allowed")
 
     def clear(self) -> None:
         """The estop was cleared another way (a programmatic release): forget the holders."""

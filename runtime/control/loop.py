@@ -35,7 +35,7 @@ from hdlrm.runtime.contract.observation import (
     normalise_scan,
 )
 from hdlrm.runtime.control.estop import is_strict_release
-from hdlrm.runtime.control.estop_authority import EstopAuthority
+from hdlrm.runtime.control.estop_authority import EstopAuthority, ReleaseResult, ReleaseVerdict
 from hdlrm.runtime.control.safety import (
     LINEAR_ONLY,
     CollisionGuard,
@@ -416,22 +416,21 @@ class ControlLoop:
         """Clear the estop. ``checked``: only as the estop authority allows ``source`` (decided under the
         estop lock, so a concurrent ``true`` is never lost); a refusal is counted on ``estop``. Returns
         whether the estop is now released."""
-        why: str | None = None
+        result = ReleaseResult(ReleaseVerdict.CLEARED)
         with self._estop_lock:
             if not self.estop_active:
                 return True
             if checked:
-                clear, why = self.estop_authority.release(source)
+                result = self.estop_authority.release(source)
             else:
-                clear = True
                 self.estop_authority.clear()
-            if clear:
+            if result.cleared:
                 self._clear_estop_locked()
-        if not clear:
-            if why is not None and why.startswith("release ignored"):
-                self.reject("estop", why)  # the estop stays latched
-            else:
-                log.warning("estop: %s", why)
+        if result.refused:
+            self.reject("estop", result.why or "release refused", kind="authority")  # the estop stays latched
+            return False
+        if not result.cleared:
+            log.warning("estop: %s", result.why)
             return False
         log.warning("estop released")
         return True

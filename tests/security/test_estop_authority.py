@@ -11,7 +11,7 @@ from helpers.secure import free_port
 
 from hdlrm.runtime.config import RuntimeConfig, config_from_dict
 from hdlrm.runtime.contract.errors import ConfigError
-from hdlrm.runtime.control.estop_authority import EstopAuthority
+from hdlrm.runtime.control.estop_authority import EstopAuthority, ReleaseResult, ReleaseVerdict
 from hdlrm.runtime.drivers.odrive import cansimple as od
 from hdlrm.runtime.ros2 import messages as m
 from hdlrm.runtime.transport.zenoh_transport import ZenohTransport
@@ -19,19 +19,25 @@ from hdlrm.runtime.transport.zenoh_transport import ZenohTransport
 RELEASE_CMDS = {od.Cmd.CLEAR_ERRORS, od.Cmd.SET_AXIS_STATE}
 
 
+CLEARED = ReleaseResult(ReleaseVerdict.CLEARED)
+
+
 def test_authority_rules():
     a, b = "gid:" + "aa" * 16, "gid:" + "bb" * 16
     auth = EstopAuthority()
     auth.hold(a)
-    assert auth.release(b) == (False, f"release ignored: from {b}, held by {a}, not allowed")
-    assert auth.release(None)[0] is False  # an identified latch is not released by an unidentified sender
-    assert auth.release(a) == (True, None) and auth.holders == []
+    refused = auth.release(b)
+    assert refused == ReleaseResult(ReleaseVerdict.REFUSED, f"release ignored: from {b}, held by {a}, not allowed")
+    assert refused.refused and not refused.cleared
+    assert auth.release(None).refused  # an identified latch is not released by an unidentified sender
+    released = auth.release(a)
+    assert released == CLEARED and released.cleared and not released.refused and auth.holders == []
     auth.hold(None)
-    assert auth.release(None) == (True, None)  # nothing to compare: documented in estop_authority
+    assert auth.release(None) == CLEARED  # nothing to compare: documented in estop_authority
     listed = EstopAuthority(["zid:1234abcd"])
     listed.hold("zid:99")
-    assert listed.release("zid:99")[0] is False and listed.release("zid:1234abcd") == (True, None)
-    assert EstopAuthority(["any"]).release("zid:5") == (True, None)
+    assert listed.release("zid:99").refused and listed.release("zid:1234abcd") == CLEARED
+    assert EstopAuthority(["any"]).release("zid:5") == CLEARED
 
 
 def test_two_holders_must_both_release_like_buttons_in_series():
@@ -39,9 +45,10 @@ def test_two_holders_must_both_release_like_buttons_in_series():
     auth = EstopAuthority()
     auth.hold(a)
     auth.hold(b)
-    clear, why = auth.release(a)
-    assert not clear and why == f"released by {a}; still held by {b}"
-    assert auth.latched_by == b and auth.release(b) == (True, None)
+    partial = auth.release(a)
+    assert partial == ReleaseResult(ReleaseVerdict.STILL_HELD, f"released by {a}; still held by {b}")
+    assert not partial.cleared and not partial.refused  # a partial release is not a refusal
+    assert auth.latched_by == b and auth.release(b) == CLEARED
 
 
 @pytest.mark.parametrize("bad", [[], ["gid:12"], ["zid:XYZ"], ["samesource"], ["GID:" + "a" * 32]])
@@ -58,6 +65,7 @@ def test_loop_release_point_counts_refusals(tmp_path):
         assert loop.on_estop(m.Bool(True), source="gid:" + "01" * 16)
         assert not loop.on_estop(m.Bool(False), source="gid:" + "02" * 16)
         assert loop.estop_active and loop.rejected["estop"] == 1 and "held by gid:0101" in loop.last_rejection
+        assert loop.rejected_kinds == {"estop/authority": 1}  # as status rejected_by_kind documents
         assert loop.on_estop(m.Bool(False), source="gid:" + "01" * 16)
         assert not loop.estop_active
         # a second `true` while latched, from another source: both must release

@@ -30,9 +30,9 @@ MIN_CONTROL_PERIOD_S = 0.01
 MAX_CONTROL_PERIOD_S = 1.0
 
 
-def _ranged(default: Any, lo: float | None, hi: float | None) -> Any:
-    """A field with a default and an inclusive range (checked by the loader and by validate())."""
-    return field(default=default, metadata={"range": (lo, hi)})
+#: A field with a default and an inclusive range (checked by the loader and by validate()): the one helper
+#: in the shared loader (runtime/contract/config_loader.py), under the short name this module's fields use.
+_ranged = config_loader.ranged
 
 
 @dataclass

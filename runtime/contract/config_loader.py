@@ -266,6 +266,16 @@ def load(cls: type[T], path: str | Path | None, overrides: Iterable[str | tuple[
 # --- ranges --------------------------------------------------------------------------------------------
 
 
+def ranged(default: Any, lo: float | None, hi: float | None, doc: str = "") -> Any:
+    """A dataclass field with a default and an inclusive range ``[lo, hi]`` (None = unbounded), checked by
+    :func:`check_ranges` (so by :func:`from_dict` and the configs' ``validate()``); ``doc``: what it is.
+    The one way every config and description in the project declares a ranged number."""
+    metadata: dict[str, Any] = {"range": (lo, hi)}
+    if doc:
+        metadata["doc"] = doc
+    return dataclasses.field(default=default, metadata=metadata)
+
+
 def field_range(f: dataclasses.Field[Any]) -> tuple[float | None, float | None] | None:
     """The ``(lo, hi)`` range declared in a field's metadata, or None."""
     r = f.metadata.get("range")

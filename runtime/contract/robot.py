@@ -29,21 +29,18 @@ from pathlib import Path
 from typing import Any, Literal
 
 from hdlrm.runtime.contract import config_loader
+from hdlrm.runtime.contract.config_loader import ranged
 from hdlrm.runtime.contract.errors import ConfigError, ModelError
 
 #: The shipped robot file, relative to a source checkout (deployments point ``robot_file`` at their copy).
 DEFAULT_ROBOT_FILE = Path("deploy/robot.toml")
 
 
-def _r(default: Any, lo: float | None, hi: float | None, doc: str) -> Any:
-    return field(default=default, metadata={"range": (lo, hi), "doc": doc})
-
-
 @dataclass(frozen=True)
 class WheelMount:
     """Where one wheel's motor controller sits on the CAN bus and which way it turns."""
 
-    node_id: int = _r(0, 0, 0x3F, "ODrive CAN node id of this wheel's axis")
+    node_id: int = ranged(0, 0, 0x3F, "ODrive CAN node id of this wheel's axis")
     #: +1 or -1: motor rev/s = direction * gear_ratio * wheel rev/s (a mirror-mounted motor needs -1).
     direction: Literal[1, -1] = 1
 
@@ -59,36 +56,36 @@ class RobotDescription:
 
     name: str = "hdlrm-diff-drive"
     # --- geometry ----------------------------------------------------------------------------------------
-    footprint_radius_m: float = _r(0.2, 0.05, 5.0, "radius of the circle the robot's footprint fits in")
-    wheel_radius_m: float = _r(0.05, 0.005, 1.0, "driven wheel radius")
-    track_width_m: float = _r(0.30, 0.02, 5.0, "distance between the two wheel contact points")
+    footprint_radius_m: float = ranged(0.2, 0.05, 5.0, "radius of the circle the robot's footprint fits in")
+    wheel_radius_m: float = ranged(0.05, 0.005, 1.0, "driven wheel radius")
+    track_width_m: float = ranged(0.30, 0.02, 5.0, "distance between the two wheel contact points")
     # --- drivetrain ----------------------------------------------------------------------------------------
-    gear_ratio: float = _r(10.0, 0.01, 1000.0, "motor revolutions per wheel revolution")
-    max_motor_rev_s: float = _r(40.0, 0.1, 100.0, "motor speed limit; faster commands are scaled down together")
+    gear_ratio: float = ranged(10.0, 0.01, 1000.0, "motor revolutions per wheel revolution")
+    max_motor_rev_s: float = ranged(40.0, 0.1, 100.0, "motor speed limit; faster commands are scaled down together")
     left: WheelMount = field(default_factory=lambda: WheelMount(node_id=0, direction=1))
     right: WheelMount = field(default_factory=lambda: WheelMount(node_id=1, direction=-1))
     # --- limits (the envelope a model's action table must fit) ----------------------------------------------
-    max_linear_speed_m_s: float = _r(0.8, 0.01, 10.0, "forward/backward speed limit")
-    max_angular_speed_rad_s: float = _r(1.5, 0.01, 20.0, "turn rate limit")
-    max_linear_accel_m_s2: float = _r(1.0, 0.01, 50.0, "linear acceleration limit (the ODrive ramp rate)")
-    max_angular_accel_rad_s2: float = _r(3.0, 0.01, 200.0, "angular acceleration limit")
+    max_linear_speed_m_s: float = ranged(0.8, 0.01, 10.0, "forward/backward speed limit")
+    max_angular_speed_rad_s: float = ranged(1.5, 0.01, 20.0, "turn rate limit")
+    max_linear_accel_m_s2: float = ranged(1.0, 0.01, 50.0, "linear acceleration limit (the ODrive ramp rate)")
+    max_angular_accel_rad_s2: float = ranged(3.0, 0.01, 200.0, "angular acceleration limit")
     # --- mass and drivetrain physics (simulators, energy model) ---------------------------------------------
-    mass_kg: float = _r(12.0, 0.1, 1000.0, "total mass")
-    yaw_inertia_kg_m2: float = _r(0.24, 1e-4, 1000.0, "moment of inertia about the vertical axis")
-    wheel_inertia_kg_m2: float = _r(0.0005, 0.0, 10.0, "per wheel, incl. the rotor reflected through the gear")
-    rolling_resistance: float = _r(0.02, 0.0, 1.0, "coefficient C_rr: resisting force = C_rr x normal force")
-    torque_constant_nm_a: float = _r(0.05, 1e-4, 10.0, "motor torque constant at the motor shaft")
-    winding_resistance_ohm: float = _r(0.2, 0.0, 100.0, "per motor")
-    idle_power_w: float = _r(0.0, 0.0, 1000.0, "electronics; 0 so that energy counts control effort only")
-    regen_efficiency: float = _r(0.0, 0.0, 1.0, "fraction of negative mechanical power recovered")
+    mass_kg: float = ranged(12.0, 0.1, 1000.0, "total mass")
+    yaw_inertia_kg_m2: float = ranged(0.24, 1e-4, 1000.0, "moment of inertia about the vertical axis")
+    wheel_inertia_kg_m2: float = ranged(0.0005, 0.0, 10.0, "per wheel, incl. the rotor reflected through the gear")
+    rolling_resistance: float = ranged(0.02, 0.0, 1.0, "coefficient C_rr: resisting force = C_rr x normal force")
+    torque_constant_nm_a: float = ranged(0.05, 1e-4, 10.0, "motor torque constant at the motor shaft")
+    winding_resistance_ohm: float = ranged(0.2, 0.0, 100.0, "per motor")
+    idle_power_w: float = ranged(0.0, 0.0, 1000.0, "electronics; 0 so that energy counts control effort only")
+    regen_efficiency: float = ranged(0.0, 0.0, 1.0, "fraction of negative mechanical power recovered")
     # --- body (the pybullet URDF) --------------------------------------------------------------------------
-    wheel_width_m: float = _r(0.025, 0.001, 1.0, "wheel width")
-    wheel_mass_kg: float = _r(0.4, 0.001, 100.0, "mass of one wheel")
-    body_height_m: float = _r(0.15, 0.01, 5.0, "height of the cylindrical body")
-    ground_clearance_m: float = _r(0.02, 0.0, 1.0, "height of the body's underside above the ground")
-    caster_radius_m: float = _r(0.02, 0.001, 1.0, "radius of the front and rear ball casters")
-    caster_gap_m: float = _r(0.003, 0.0, 0.1, "casters float this far above the ground when level")
-    lidar_height_m: float = _r(0.22, 0.01, 5.0, "height of the LiDAR's scan plane above the ground")
+    wheel_width_m: float = ranged(0.025, 0.001, 1.0, "wheel width")
+    wheel_mass_kg: float = ranged(0.4, 0.001, 100.0, "mass of one wheel")
+    body_height_m: float = ranged(0.15, 0.01, 5.0, "height of the cylindrical body")
+    ground_clearance_m: float = ranged(0.02, 0.0, 1.0, "height of the body's underside above the ground")
+    caster_radius_m: float = ranged(0.02, 0.001, 1.0, "radius of the front and rear ball casters")
+    caster_gap_m: float = ranged(0.003, 0.0, 0.1, "casters float this far above the ground when level")
+    lidar_height_m: float = ranged(0.22, 0.01, 5.0, "height of the LiDAR's scan plane above the ground")
 
     def validate(self) -> RobotDescription:
         """Ranges, then consistency; raises :class:`ConfigError` (one line). Returns self."""

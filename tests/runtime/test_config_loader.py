@@ -16,6 +16,7 @@ from hdlrm.runtime.contract.config_loader import (
     load,
     load_toml,
     parse_override,
+    ranged,
     to_toml,
 )
 from hdlrm.runtime.contract.errors import ConfigError
@@ -158,3 +159,26 @@ def test_to_toml_reads_back_equal():
 
     assert from_dict(Schema, tomllib.loads(to_toml(c))) == c
     assert "[left]" in to_toml(c) and "weights = { a = 0.25, b = 2.0 }" in to_toml(c)
+
+
+@dataclass
+class _Ranged:
+    gain: float = ranged(0.5, 0.05, 5.0, "controller gain")
+    count: int = ranged(3, 1, None)
+
+
+def test_ranged_is_the_one_field_helper_of_every_config():
+    from dataclasses import fields
+
+    from hdlrm.runtime import config as runtime_config
+    from hdlrm.runtime.contract.robot import RobotDescription
+
+    meta = {f.name: dict(f.metadata) for f in fields(_Ranged)}
+    assert meta == {"gain": {"range": (0.05, 5.0), "doc": "controller gain"}, "count": {"range": (1, None)}}
+    check_ranges(_Ranged(count=10**9))  # unbounded above
+    with pytest.raises(ConfigError, match=r"count = 0 is outside its range \[1, inf\]"):
+        from_dict(_Ranged, {"count": 0})
+    # the runtime config and the robot description declare their ranges with it
+    assert runtime_config._ranged is ranged
+    wheel = {f.name: f for f in fields(RobotDescription)}["wheel_radius_m"]
+    assert wheel.metadata == {"range": (0.005, 1.0), "doc": "driven wheel radius"}

@@ -99,6 +99,8 @@ class Guidance:
         self._planner_t = -math.inf
         self._planner_frame = "odom"
         self._costmap: tuple[int, Costmap] | None = None  # (map sequence number, its planning costmap)
+        #: the online map's last obstacle mask, its grid and the costmap built from it
+        self._online_costmap: tuple[np.ndarray, GridGeometry, Costmap] | None = None
         # outputs
         self._latest: SubGoal | None = None
         self.source = "none"
@@ -279,12 +281,14 @@ class Guidance:
         if pl is None or self._planner_key != key or stale or not pl.reachable(rx, ry) or self._blocked_ahead(
                 pl, rx, ry):
             t0 = time.perf_counter()
-            if src == "map" and pl is not None and self._planner_key == key and pl.retarget((gx, gy)):
-                # the same static map and goal: the distance field cannot have changed, only the robot
-                # moved; the wave continues from where it stopped if the robot left the computed region
+            cm = costmap()
+            if pl is not None and self._planner_key == key and pl.costmap is cm and pl.retarget((gx, gy)):
+                # the same costmap (a static map, or an online map whose obstacles did not change) and goal:
+                # the distance field cannot have changed, only the robot moved; the wave continues from
+                # where it stopped if the robot left the computed region
                 pl.extend_to(rx, ry)
             else:
-                pl = FieldPlanner(costmap(), (gx, gy), start_xy=(rx, ry))
+                pl = FieldPlanner(cm, (gx, gy), start_xy=(rx, ry))
             self._timing(self.plan_ms, time.perf_counter() - t0)
             self._planner, self._planner_key, self._planner_t = pl, key, now
             self.replans += 1
@@ -331,9 +335,15 @@ class Guidance:
 
         def costmap() -> Costmap:
             # the obstacle mask straight from the log-odds (the cells occupancy() reports >= 65), skipping
-            # the int8 conversion the published map needs
-            return planning_costmap_from_occupied(om.occupied(), om.geometry, c.robot_radius_m, c.inflation_m,
-                                                  c.plan_resolution_m)
+            # the int8 conversion the published map needs; unchanged obstacles = the same costmap (the
+            # planner reads nothing else: unknown and free cells are both traversable)
+            mask, geo = om.occupied(), om.geometry
+            last = self._online_costmap
+            if last is not None and last[1] == geo and np.array_equal(last[0], mask):
+                return last[2]
+            cm = planning_costmap_from_occupied(mask, geo, c.robot_radius_m, c.inflation_m, c.plan_resolution_m)
+            self._online_costmap = (mask, geo, cm)
+            return cm
 
         return self._from_grid("online", ("online", goal.seq, om.origin.tobytes()), self.frames.odom_frame,
                                costmap, goal, odom, now)

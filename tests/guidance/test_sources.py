@@ -359,3 +359,31 @@ def test_static_map_replans_reuse_the_field_while_the_goal_stays() -> None:
     g.set_goal("map", -2.0, 3.0)  # a new goal: a new field
     g.step(now=1.1)
     assert g.replans == 3 and g._planner is not planner
+
+
+def test_online_replans_reuse_the_field_while_the_obstacles_are_unchanged() -> None:
+    g, _ = engine(online=True, lookahead_m=1.5, replan_period_s=0.5)
+    g.set_goal("odom", 4.0, 0.0)
+    n = 360
+    ang = -math.pi + 2 * math.pi / n * np.arange(n)
+
+    def wall_scan(dist: float) -> m.LaserScan:
+        r = np.full(n, np.inf, np.float32)
+        front = np.cos(ang) > 0.8
+        r[front] = dist / np.cos(ang[front])
+        return m.LaserScan(m.Header(m.Time(0, 0), "laser"), -math.pi, math.pi, 2 * math.pi / n, 0.0, 0.0, 0.1,
+                           10.0, r)
+
+    for k in range(3):  # the wall is seen (its cells cross the obstacle threshold on the first scan)
+        g.observe(0.0, 0.0, 0.0, cdr(wall_scan(2.0)))  # type: ignore[arg-type]
+        g.step(now=0.2 * k)
+    first = g._planner
+    assert first is not None and g.replans >= 1
+    replans = g.replans
+    g.observe(0.0, 0.0, 0.0, cdr(wall_scan(2.0)))  # type: ignore[arg-type]
+    g.step(now=1.0)  # periodic replan, same obstacles: the same costmap and field
+    assert g.replans == replans + 1 and g._planner is first
+    # returns from behind the wall (cells never seen before): new obstacles, a new costmap and field
+    g.observe(0.0, 0.0, 0.0, cdr(wall_scan(3.0)))  # type: ignore[arg-type]
+    sg = g.step(now=2.0)
+    assert g._planner is not first and sg is not None and sg.source == "online"

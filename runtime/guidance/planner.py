@@ -112,23 +112,30 @@ class Wavefront:
             if pending.size == 0:
                 self.settled = math.inf
                 break
-            dp = dist[pending]
+            # (take / compress: the same values as fancy and boolean indexing, with less call overhead,
+            # which is most of an iteration's cost on fronts of a few hundred cells)
+            dp = dist.take(pending)
             lo = float(dp.min())
             self.settled = lo
             if stop is not None and dist[stop] + stop_margin <= lo:
                 break
             sel = dp <= lo + delta
-            front, df = pending[sel], dp[sel]
-            rest = pending[~sel]
+            front, df = pending.compress(sel), dp.compress(sel)
+            rest = pending.compress(~sel)
             nb = front[:, None] + offs
-            cand = df[:, None] + _LEN * (half[front][:, None] + half[nb])
-            better = cand < dist[nb]
-            nb, cand = nb[better], cand[better]
+            # edge = length x (half cost here + half cost there), then + the distance: the same float
+            # operations as before in place, so the distances are bit-identical
+            cand = half.take(nb)
+            cand += half.take(front)[:, None]
+            cand *= _LEN
+            cand += df[:, None]
+            better = (cand < dist.take(nb)).ravel()
+            nb, cand = nb.ravel().compress(better), cand.ravel().compress(better)
             np.minimum.at(dist, nb, cand)  # duplicates resolved by the ufunc: each cell keeps its best
-            pending = np.concatenate([rest, nb]) if rest.size else nb
+            pending = np.concatenate((rest, nb)) if rest.size else nb
             k = arange[: pending.size]
             stamp[pending] = k
-            pending = pending[stamp[pending] == k]
+            pending = pending.compress(stamp.take(pending) == k)
             self.iterations += 1
         self._pending = pending
 

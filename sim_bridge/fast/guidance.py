@@ -3,30 +3,53 @@
 ``SimGuidance(mode, n_envs)`` keeps one guidance state per environment and, each control step, replaces
 the goal a policy sees with the sub-goal: ``apply(sim, obs)`` rewrites ``obs["goal"]`` (what DWA / APF /
 greedy read) and ``obs["state"]`` (the learned policy's goal distance and bearing), in the same layout.
-The simulator's own goal, success test and reward are untouched.
+The simulator's own goal, success test and reward are untouched. All environments are handled together
+(:mod:`hdlrm.runtime.guidance.batched_planning`, :mod:`hdlrm.runtime.guidance.batched_map`): per-env Python
+calls cost more than the arithmetic.
 
 * ``map``: the world's true static occupancy (walls, boxes, cylinders; no pedestrians) rasterised at
-  ``resolution_m``, given to the planner as a static map. One distance field per episode (the goal is
-  fixed), so the per-step cost is a short descent.
-* ``online``: an :class:`~hdlrm.runtime.guidance.online_map.OnlineMap` per environment, updated from the
-  simulated scan every step, with unknown cells free; replanned every ``replan_steps`` steps and when
-  the robot is not connected to the goal on the current field.
+  ``resolution_m``, given to the runtime's planner (planning_costmap + FieldPlanner) as a static map. One
+  distance field per episode (the goal is fixed); every step each env gets ``FieldPlanner.subgoal`` of its
+  pose, computed for all envs at once with bit-identical results.
+* ``online``: behaves like the runtime's Guidance engine (runtime/guidance/guidance.py), with its parameters
+  (``[guidance]`` defaults of hdlrm.runtime.config.GuidanceConfig): a guidance tick every
+  ``1 / rate_hz`` of sim time (5 Hz: every 2nd control step, counted from the episode's start), which
+  integrates the newest scan into the env's rolling log-odds map (unknown cells free) and computes the
+  sub-goal, held until the next tick (all envs tick together, as one guidance thread would serve many
+  robots; an episode that starts between ticks drives to its goal until the next one, as the runtime's
+  loop does before its first sub-goal). A tick replans when there is no plan yet, the map was re-centred,
+  the plan is ``replan_period_s`` old (1 s), the robot is off the computed field, or an obstacle seen on
+  the map lies on the next ``BLOCKED_AHEAD_M`` of the path -- the runtime's rules. Replans are bounded to
+  ``max_replans_per_step`` per vector step (forced ones first, then the oldest plans; a deferred env keeps
+  following its previous plan) and batched into one wavefront; they search the map max-pooled to
+  ``plan_resolution_m`` with the robot radius grown by the pooling (a superset of the cells the runtime's
+  fine-grid inflation blocks).
 * ``none``: the goal itself (today's behaviour).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from hdlrm.runtime.config import GuidanceConfig
 from hdlrm.runtime.contract.observation import build_state
-from hdlrm.runtime.guidance.costmap import GridGeometry, planning_costmap
-from hdlrm.runtime.guidance.online_map import OnlineMap, OnlineMapConfig
-from hdlrm.runtime.guidance.planner import FieldPlanner, NoPath
-from hdlrm.sim_bridge.worlds.scenario import Scenario, static_clearance
+from hdlrm.runtime.guidance.batched_map import BatchedOnlineMap
+from hdlrm.runtime.guidance.batched_planning import (
+    FieldStack,
+    distance_fields,
+    path_blocked,
+    pooled_costmaps,
+    subgoals,
+)
+from hdlrm.runtime.guidance.costmap import Costmap, GridGeometry, planning_costmap
+from hdlrm.runtime.guidance.online_map import OnlineMapConfig
+from hdlrm.runtime.guidance.planner import FieldPlanner, NoPath, nearest_free
+from hdlrm.sim_bridge.worlds.geometry import inside_boxes, point_segment_distance
+from hdlrm.sim_bridge.worlds.scenario import Scenario
 
 GUIDANCE_MODES = ("none", "map", "online")
 #: Training also accepts "mixed": even env slots use map guidance, odd ones online.
@@ -35,28 +58,83 @@ TRAINING_GUIDANCE = (*GUIDANCE_MODES, "mixed")
 
 def true_occupancy(sc: Scenario, resolution_m: float = 0.1, margin_m: float = 0.5) -> tuple[np.ndarray, GridGeometry]:
     """The scenario's static geometry as an OccupancyGrid-style int8 array (100 = a cell the geometry
-    touches, 0 = free) and its placement; pedestrians are not in it (a map server would not have them)."""
+    touches, 0 = free) and its placement; pedestrians are not in it (a map server would not have them).
+
+    A cell is occupied when its centre lies within half a cell diagonal of a wall, box or cylinder
+    (``static_clearance <= resolution_m / sqrt(2)``). Each object is tested only on the cells of its own
+    bounding box grown by that distance (the same per-cell distances as testing every cell against every
+    object, ~20x less work: a structured world has 30-odd walls and 15,000 cells)."""
     xmin, ymin, xmax, ymax = sc.bounds
     xmin, ymin = xmin - margin_m, ymin - margin_m
     w = int(math.ceil((xmax + margin_m - xmin) / resolution_m))
     h = int(math.ceil((ymax + margin_m - ymin) / resolution_m))
     geo = GridGeometry(xmin, ymin, resolution_m, w, h)
-    cx, cy = geo.centre(np.arange(h)[:, None], np.arange(w)[None, :])
-    clear = static_clearance(np.broadcast_to(cx, (h, w)), np.broadcast_to(cy, (h, w)), sc.walls, sc.cylinders,
-                             sc.boxes)
-    occ = np.where(clear <= resolution_m * math.sqrt(0.5), 100, 0).astype(np.int8)
-    return occ, geo
+    thr = resolution_m * math.sqrt(0.5)
+    occ = np.zeros((h, w), bool)
+
+    def cells(x0: float, y0: float, x1: float, y1: float) -> tuple[slice, slice, np.ndarray, np.ndarray] | None:
+        """The cells whose centres can lie within thr of the box [x0, x1] x [y0, y1], and those centres."""
+        j0 = max(0, int(math.floor((x0 - thr - xmin) / resolution_m)) - 1)
+        j1 = min(w, int(math.ceil((x1 + thr - xmin) / resolution_m)) + 1)
+        i0 = max(0, int(math.floor((y0 - thr - ymin) / resolution_m)) - 1)
+        i1 = min(h, int(math.ceil((y1 + thr - ymin) / resolution_m)) + 1)
+        if i0 >= i1 or j0 >= j1:
+            return None
+        cx, cy = geo.centre(np.arange(i0, i1)[:, None], np.arange(j0, j1)[None, :])
+        return (slice(i0, i1), slice(j0, j1), np.broadcast_to(cx, (i1 - i0, j1 - j0)),
+                np.broadcast_to(cy, (i1 - i0, j1 - j0)))
+
+    walls = np.asarray(sc.walls, np.float64).reshape(-1, 4)
+    for k in range(len(walls)):
+        x1, y1, x2, y2 = walls[k]
+        box = cells(min(x1, x2), min(y1, y2), max(x1, x2), max(y1, y2))
+        if box is not None:
+            si, sj, cx, cy = box
+            occ[si, sj] |= point_segment_distance(cx, cy, walls[k: k + 1])[..., 0] <= thr
+    cyl = np.asarray(sc.cylinders, np.float64).reshape(-1, 3)
+    for k in range(len(cyl)):
+        x, y, r = cyl[k]
+        box = cells(x - r, y - r, x + r, y + r)
+        if box is not None:
+            si, sj, cx, cy = box
+            dc = np.hypot(cx[..., None] - cyl[k: k + 1, 0], cy[..., None] - cyl[k: k + 1, 1])
+            occ[si, sj] |= np.maximum(dc - cyl[k: k + 1, 2], 0.0)[..., 0] <= thr
+    boxes = np.asarray(sc.boxes, np.float64).reshape(-1, 5)
+    for k in range(len(boxes)):
+        bx, by, hx, hy, _ = boxes[k]
+        rad = math.hypot(hx, hy)
+        box = cells(bx - rad, by - rad, bx + rad, by + rad)
+        if box is not None:
+            si, sj, cx, cy = box
+            occ[si, sj] |= inside_boxes(cx, cy, boxes)  # all boxes: the same cos/sin as static_clearance's
+    return np.where(occ, 100, 0).astype(np.int8), geo
+
+
+#: The runtime's guidance defaults ([guidance] in deploy/runtime.toml): the one place the simulator's
+#: look-ahead, planner and online-guidance timing come from.
+_RUNTIME = GuidanceConfig()
+#: The runtime engine replans when a newly seen obstacle lies on this much of the path ahead
+#: (Guidance._blocked_ahead in runtime/guidance/guidance.py).
+BLOCKED_AHEAD_M = 3.0
 
 
 @dataclass
 class SimGuidanceConfig:
-    lookahead_m: float = 1.5
-    robot_radius_m: float = 0.22
-    inflation_m: float = 0.6
-    plan_resolution_m: float = 0.2
-    resolution_m: float = 0.1
-    replan_steps: int = 10  # online: replan every this many control steps (1 s at 0.1 s)
+    lookahead_m: float = _RUNTIME.lookahead_m
+    robot_radius_m: float = _RUNTIME.robot_radius_m
+    inflation_m: float = _RUNTIME.inflation_m
+    plan_resolution_m: float = _RUNTIME.plan_resolution_m
+    resolution_m: float = _RUNTIME.online_resolution_m  # the true map's and the online map's cell size
+    #: online: the guidance tick rate (mapping, replanning checks, the sub-goal) and the replanning period,
+    #: in sim time, as the runtime's guidance thread
+    rate_hz: float = _RUNTIME.rate_hz
+    replan_period_s: float = _RUNTIME.replan_period_s
+    #: online map side. Smaller than the runtime's 40 m (the worlds are < 15 m across; a map centred on the
+    #: start covers them, and the planner searches the unknown space around them too)
     online_size_m: float = 24.0
+    #: online: at most this many replans per vector step over all envs (forced ones first)
+    max_replans_per_step: int = 4
+    online_map: OnlineMapConfig = field(default_factory=OnlineMapConfig)
 
 
 class SimGuidance:
@@ -67,68 +145,181 @@ class SimGuidance:
         #: per env slot: "map" or "online" ("mixed" alternates), or "none"
         self.modes = [("map" if i % 2 == 0 else "online") if mode == "mixed" else mode for i in range(n_envs)]
         self.cfg = cfg or SimGuidanceConfig()
+        c = self.cfg
         self.n = n_envs
+        self._map_envs = np.array([i for i, m in enumerate(self.modes) if m == "map"], np.int64)
+        self._online_envs = np.array([i for i, m in enumerate(self.modes) if m == "online"], np.int64)
         self._seed = np.full(n_envs, -1, np.int64)
-        self._planner: list[FieldPlanner | None] = [None] * n_envs
-        self._maps: list[OnlineMap | None] = [None] * n_envs
-        self._age = np.zeros(n_envs, np.int64)
+        self.fields = FieldStack.empty(n_envs)
         self.subgoal = np.zeros((n_envs, 2))
         self.no_path = 0  # steps on which an env had no path (it was given the goal itself)
         self.replans = 0
+        self.deferred = 0  # online replans that waited for a later step (the per-step bound)
+        self.triggers: dict[str, int] = {"first": 0, "recentred": 0, "period": 0, "off_field": 0, "blocked": 0,
+                                         "no_path": 0}
+        self.maps: BatchedOnlineMap | None = None
+        if len(self._online_envs):
+            mc = OnlineMapConfig(**{**c.online_map.__dict__, "size_m": c.online_size_m,
+                                    "resolution_m": c.resolution_m})
+            self.maps = BatchedOnlineMap(n_envs, mc)
+        self._plan_step = np.zeros(n_envs, np.int64)  # episode step of each env's last plan
+        self._plan_recentre = np.zeros(n_envs, np.int64)
+        self._has_plan = np.zeros(n_envs, bool)
+        self._held = np.zeros((n_envs, 2))  # online: the last tick's sub-goal (or the goal: no path)
+        self._clock = 0  # apply() calls = control steps: the guidance ticks every tick_steps of them
 
-    def _plan(self, i: int, data: np.ndarray, geo: GridGeometry, goal: tuple[float, float]) -> None:
+    @property
+    def tick_steps(self) -> int:
+        return max(1, int(round(1.0 / (self.cfg.rate_hz * self._dt))))
+
+    # --- map ------------------------------------------------------------------------------------------
+    def _new_map_episode(self, i: int, sc: Scenario) -> None:
         c = self.cfg
-        cm = planning_costmap(data, geo, c.robot_radius_m, c.inflation_m, c.plan_resolution_m)
-        try:
-            self._planner[i] = FieldPlanner(cm, goal)
-        except NoPath:
-            self._planner[i] = None
-        self._age[i] = 0
+        occ, geo = true_occupancy(sc, c.resolution_m)
+        cm = planning_costmap(occ, geo, c.robot_radius_m, c.inflation_m, c.plan_resolution_m)
         self.replans += 1
+        try:
+            pl = FieldPlanner(cm, (float(sc.goal[0]), float(sc.goal[1])))
+        except NoPath:
+            self.fields.clear(i)
+            return
+        g = pl.costmap.geometry
+        vis = pl.costmap.occupied if pl.costmap.occupied is not None else pl.costmap.blocked
+        self.fields.set(i, pl.field.dist, vis, (g.origin_x, g.origin_y), g.resolution, pl.field.goal_cell, pl.goal)
 
-    def _new_episode(self, i: int, sim: Any) -> None:
-        sc = sim.scenario(i)
-        self._seed[i] = sc.seed
-        goal = (float(sc.goal[0]), float(sc.goal[1]))
-        if self.modes[i] == "map":
-            occ, geo = true_occupancy(sc, self.cfg.resolution_m)
-            self._plan(i, occ, geo, goal)
-        elif self.modes[i] == "online":
-            om = OnlineMap(OnlineMapConfig(size_m=self.cfg.online_size_m, resolution_m=self.cfg.resolution_m),
-                           centre=(float(sc.start[0]), float(sc.start[1])))
-            self._maps[i] = om
-            self._planner[i] = None
+    def _map_subgoals(self, idx: np.ndarray, x: np.ndarray, y: np.ndarray, goal: np.ndarray) -> None:
+        have = self.fields.valid[idx]
+        sub = goal[idx].copy()
+        if have.any():
+            s, ok = subgoals(self.fields, idx[have], x[idx[have]], y[idx[have]], self.cfg.lookahead_m)
+            rows = np.nonzero(have)[0]
+            sub[rows[ok]] = s[ok]
+            self.no_path += int((~ok).sum())
+        self.no_path += int((~have).sum())
+        self.subgoal[idx] = sub
+
+    # --- online ---------------------------------------------------------------------------------------
+    def _new_online_episode(self, i: int, sc: Scenario) -> None:
+        assert self.maps is not None
+        self.maps.reset(i, (float(sc.start[0]), float(sc.start[1])))
+        self.fields.clear(i)
+        self._has_plan[i] = False
+        self._held[i] = sc.goal
+
+    def _replan(self, idx: np.ndarray, x: np.ndarray, y: np.ndarray, goal: np.ndarray, steps: np.ndarray) -> None:
+        """New fields for envs idx: their online maps as costmaps at the planning resolution (obstacles
+        max-pooled, then inflated on the coarse grid with the robot radius grown by the pooling's reach, so
+        every coarse cell the runtime's fine-grid inflation + pooling blocks is blocked here too), one batched
+        wavefront, stopped once each robot's cell is final + 3 m (FieldPlanner's margin)."""
+        assert self.maps is not None
+        c, m = self.cfg, self.maps
+        f = max(1, int(round(c.plan_resolution_m / m.res)))
+        cres = m.res * f
+        radius = c.robot_radius_m + (f - 1) * m.res * math.sqrt(2.0)
+        blocked, cost, occ = pooled_costmaps(m.occupied(idx), f, radius / cres, c.inflation_m / cres)
+        goals, stops, rows = [], [], []
+        snap = max(1, int(round(0.6 / cres)))
+        for k, i in enumerate(map(int, idx)):
+            self.replans += 1
+            self._plan_step[i] = steps[i]
+            self._plan_recentre[i] = m.recentred[i]
+            self._has_plan[i] = True
+            g = GridGeometry(float(m.origin[i, 0]), float(m.origin[i, 1]), cres, blocked.shape[2], blocked.shape[1])
+            gi, gj = g.cell_of(float(goal[i, 0]), float(goal[i, 1]))
+            cell: tuple[int, int] | None = (gi, gj)
+            if not g.inside(gi, gj):
+                cell = None
+            elif blocked[k, gi, gj]:  # FieldPlanner: a blocked goal plans to the nearest free cell in 0.6 m
+                cell = nearest_free(Costmap(g, blocked[k], cost[k]), gi, gj, snap)
+            if cell is None:
+                self.fields.clear(i)  # NoPath: the goal is off the map or inside an obstacle
+                continue
+            si, sj = g.cell_of(float(x[i]), float(y[i]))
+            goals.append(cell)
+            stops.append((si, sj) if g.inside(si, sj) else (-1, -1))
+            rows.append(k)
+        if not rows:
+            return
+        sel = np.array(rows)
+        dist = distance_fields(blocked[sel], cost[sel], np.array(goals), np.array(stops), stop_margin=3.0 / cres,
+                               toward_stop=True)
+        for r, k in enumerate(rows):
+            i = int(idx[k])
+            self.fields.set(i, dist[r], occ[k], (float(m.origin[i, 0]), float(m.origin[i, 1])), cres, goals[r],
+                            (float(goal[i, 0]), float(goal[i, 1])))
+
+    def _online_tick(self, idx: np.ndarray, sim: Any, x: np.ndarray, y: np.ndarray, goal: np.ndarray) -> None:
+        assert self.maps is not None
+        lid = sim.lidar
+        m = self.maps
+        m.update(idx, x[idx], y[idx], sim.pose[idx, 2], sim._last_lidar[idx], lid.angle_min, lid.angle_increment,
+                 lid.range_min, lid.range_max)
+        steps = np.asarray(sim.steps, np.int64)
+        # the runtime's replanning rules, in order of urgency
+        forced = np.zeros(len(idx), bool)
+        why = np.full(len(idx), "", object)
+        first = ~self._has_plan[idx]
+        why[first] = "first"
+        recentred = self._has_plan[idx] & (m.recentred[idx] != self._plan_recentre[idx])
+        why[recentred & (why == "")] = "recentred"
+        forced |= first | recentred
+        field_ok = self.fields.valid[idx] & ~forced
+        if field_ok.any():
+            sel = idx[field_ok]
+            blocked, reach = path_blocked(self.fields, sel, x[sel], y[sel], m.logodds, m.cfg.occupied_logodds,
+                                          m.origin, m.res, BLOCKED_AHEAD_M)
+            rows = np.nonzero(field_ok)[0]
+            why[rows[~reach & (why[rows] == "")]] = "off_field"
+            why[rows[blocked & (why[rows] == "")]] = "blocked"
+            forced[rows] |= ~reach | blocked
+        nofield = self._has_plan[idx] & ~self.fields.valid[idx] & ~forced
+        why[nofield] = "no_path"  # the last replan found no path: the runtime retries every tick
+        forced |= nofield
+        age = steps[idx] - self._plan_step[idx]
+        due = ~forced & (age * self._dt >= self.cfg.replan_period_s - 1e-9)
+        why[due] = "period"
+        order = np.concatenate([np.nonzero(forced)[0], np.nonzero(due)[0][np.argsort(-age[due], kind="stable")]])
+        budget = max(0, self.cfg.max_replans_per_step - self._replans_this_step)
+        take, wait = order[:budget], order[budget:]
+        self.deferred += len(wait)
+        for k in take:
+            self.triggers[str(why[k])] += 1
+        if len(take):
+            self._replans_this_step += len(take)
+            self._replan(idx[np.sort(take)], x, y, goal, steps)
+        have = self.fields.valid[idx]
+        sub = goal[idx].copy()
+        if have.any():
+            s, ok = subgoals(self.fields, idx[have], x[idx[have]], y[idx[have]], self.cfg.lookahead_m)
+            rows = np.nonzero(have)[0]
+            sub[rows[ok]] = s[ok]
+        self._held[idx] = sub
 
     def apply(self, sim: Any, obs: dict[str, Any]) -> dict[str, Any]:
         """Sub-goals for every env after the latest step/reset; rewrites obs['goal'] and obs['state']."""
         if self.mode == "none":
             return obs
-        lid = sim.lidar
-        goal = sim.goal
-        for i in range(self.n):
-            if int(sim.ep_seed[i]) != self._seed[i]:
-                self._new_episode(i, sim)
-            x, y, yaw = (float(v) for v in sim.pose[i])
-            g = (float(goal[i, 0]), float(goal[i, 1]))
-            if self.modes[i] == "online":
-                om = self._maps[i]
-                assert om is not None
-                om.update(x, y, yaw, sim._last_lidar[i], lid.angle_min, lid.angle_increment, lid.range_min,
-                          lid.range_max)
-                pl = self._planner[i]
-                if pl is None or self._age[i] >= self.cfg.replan_steps or not pl.reachable(x, y):
-                    self._plan(i, om.occupancy(), om.geometry, g)
-                self._age[i] += 1
-            pl = self._planner[i]
-            sub = g
-            if pl is not None:
-                try:
-                    sub = pl.subgoal(x, y, self.cfg.lookahead_m)
-                except NoPath:
-                    self.no_path += 1
-            else:
-                self.no_path += 1
-            self.subgoal[i] = sub
+        self._dt = float(sim.control_period_s)
+        self._replans_this_step = 0
+        seeds = np.asarray(sim.ep_seed, np.int64)
+        for i in map(int, np.nonzero(seeds != self._seed)[0]):
+            self._seed[i] = seeds[i]
+            sc = sim.scenario(i)
+            if self.modes[i] == "map":
+                self._new_map_episode(i, sc)
+            elif self.modes[i] == "online":
+                self._new_online_episode(i, sc)
+        x, y = np.array(sim.pose[:, 0], np.float64), np.array(sim.pose[:, 1], np.float64)
+        goal = np.array(sim.goal, np.float64)
+        if len(self._map_envs):
+            self._map_subgoals(self._map_envs, x, y, goal)
+        if len(self._online_envs):
+            on = self._online_envs
+            if self._clock % self.tick_steps == 0:  # the guidance thread's tick, for all envs at once
+                self._online_tick(on, sim, x, y, goal)
+            self.subgoal[on] = self._held[on]
+            self.no_path += int(np.all(self._held[on] == goal[on], axis=1).sum())
+        self._clock += 1
         out = dict(obs)
         out["goal"] = self.subgoal.copy()
         if "state" in obs:

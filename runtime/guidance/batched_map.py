@@ -1,0 +1,162 @@
+"""Rolling log-odds occupancy grids for N robots, updated from N scans in one vectorised pass.
+
+The fast simulator steps 16 and more robots in lockstep; :class:`~hdlrm.runtime.guidance.online_map.OnlineMap`
+costs ~0.8 ms per scan (sampling 360 rays every half cell), so one map per robot is most of a simulated step.
+:class:`BatchedOnlineMap` keeps the same grids (one ``OnlineMapConfig``: size, resolution, hit / miss
+log-odds, clamps, thresholds, free range; re-centred the same way) and updates them all at once:
+
+* **Free space by cell, not by ray sample**: a precomputed stencil of the cells within ``free_range_m`` of
+  the robot's cell centre, each with its distance and bearing. Per scan every stencil cell looks up the beam
+  nearest to its bearing and is free when it lies short of that beam's return (``range - res / 2``, or
+  ``free_range_m`` for a beam with no return): each cell once per scan (the "one observation per cell per
+  scan" rule the ray version gets from de-duplicated indices), and about a quarter of the work of sampling
+  360 rays every 5 cm. A cell a return of the same scan ends in is not cleared by it.
+* **Hits** as in OnlineMap: ``+hit`` at each return's end point, once per cell and scan.
+* Only the touched cells are clamped.
+
+What differs from OnlineMap: distances and bearings are taken from the robot's cell centre (at 0.1 m cells,
+within 7 cm of the robot), and all beams are used (no thinning to ``max_beams``). Same conventions:
+``occupied()`` is log-odds >= ``occupied_logodds``; unknown cells are traversable for the planner.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from hdlrm.runtime.guidance.costmap import GridGeometry
+from hdlrm.runtime.guidance.online_map import OnlineMapConfig
+
+
+class BatchedOnlineMap:
+    """``n`` log-odds grids (``n``, N, N) float32 in the odom frame, one per robot."""
+
+    def __init__(self, n: int, cfg: OnlineMapConfig | None = None):
+        self.cfg = cfg or OnlineMapConfig()
+        c = self.cfg
+        self.size = max(8, int(round(c.size_m / c.resolution_m)))
+        self.res = c.resolution_m
+        self.logodds = np.zeros((n, self.size, self.size), np.float32)
+        self.origin = np.zeros((n, 2))
+        self.updates = np.zeros(n, np.int64)
+        self.recentred = np.zeros(n, np.int64)  # bumped on every shift of the grid (plans on it are stale)
+        self._stamp = np.zeros(n * self.size * self.size, np.int32)  # scratch: de-duplication of hit cells
+        rc = int(math.floor(c.free_range_m / c.resolution_m))
+        di, dj = np.mgrid[-rc: rc + 1, -rc: rc + 1]
+        dist = np.hypot(di, dj) * c.resolution_m
+        keep = (dist < c.free_range_m) & ((di != 0) | (dj != 0))
+        self._di, self._dj = di[keep].astype(np.int32), dj[keep].astype(np.int32)
+        self._offset = (self._di * self.size + self._dj).astype(np.int32)  # flat offset within a grid
+        self._dist = dist[keep].astype(np.float32)
+        self._bearing = np.arctan2(self._di, self._dj)  # world bearing of each stencil cell, radians
+        self._reach = rc
+        if n * self.size * self.size >= 2**31:
+            raise ValueError(f"{n} maps of {self.size} x {self.size} cells exceed int32 indexing")
+
+    @property
+    def n(self) -> int:
+        return int(self.logodds.shape[0])
+
+    def geometry(self, i: int) -> GridGeometry:
+        return GridGeometry(float(self.origin[i, 0]), float(self.origin[i, 1]), self.res, self.size, self.size)
+
+    def reset(self, i: int, centre: tuple[float, float]) -> None:
+        """Forget robot i's map and centre it on ``centre`` (OnlineMap.reset)."""
+        half = self.size * self.res / 2
+        self.origin[i] = np.floor((np.asarray(centre, float) - half) / self.res) * self.res
+        self.logodds[i] = 0.0
+        self.updates[i] = 0
+        self.recentred[i] += 1
+
+    def _follow(self, idx: np.ndarray, x: np.ndarray, y: np.ndarray) -> None:
+        """Re-centre (whole cells) the grids whose robot came within a quarter of the size of their edge."""
+        half = self.size * self.res / 2
+        far = (np.abs(x - (self.origin[idx, 0] + half)) > half / 2) | (np.abs(y - (self.origin[idx, 1] + half))
+                                                                         > half / 2)
+        for k in np.nonzero(far)[0]:
+            i = int(idx[k])
+            new = np.floor((np.array([x[k], y[k]]) - half) / self.res) * self.res
+            dj, di = np.round((new - self.origin[i]) / self.res).astype(int)
+            old = self.logodds[i].copy()
+            self.logodds[i] = 0.0
+            n = self.size
+            si0, si1 = max(0, di), min(n, n + di)
+            sj0, sj1 = max(0, dj), min(n, n + dj)
+            if si0 < si1 and sj0 < sj1:
+                self.logodds[i, si0 - di: si1 - di, sj0 - dj: sj1 - dj] = old[si0:si1, sj0:sj1]
+            self.origin[i] = self.origin[i] + np.array([dj, di]) * self.res
+            self.recentred[i] += 1
+
+    def update(self, idx: np.ndarray, x: np.ndarray, y: np.ndarray, yaw: np.ndarray, ranges: np.ndarray,
+               angle_min: float, angle_increment: float, range_min: float, range_max: float) -> None:
+        """Integrate one scan per robot ``idx`` (k,) taken at poses (x, y, yaw) (k,); ``ranges`` (k, beams) in
+        metres: +inf / NaN / out of range = no return (free out to ``free_range_m``), ``-inf`` = too close
+        (ignored), as OnlineMap.update. Raises ValueError for a non-finite pose."""
+        c = self.cfg
+        idx = np.asarray(idx, np.int64)
+        if idx.size == 0:
+            return
+        x, y, yaw = (np.asarray(v, np.float64) for v in (x, y, yaw))
+        if not (np.isfinite(x).all() and np.isfinite(y).all() and np.isfinite(yaw).all()):
+            raise ValueError("scan pose is not finite")
+        self._follow(idx, x, y)
+        r = np.asarray(ranges, np.float64).reshape(len(idx), -1)
+        beams = r.shape[1]
+        n, res = self.size, self.res
+        cells = n * n
+        hit = np.isfinite(r) & (r >= range_min) & (r <= range_max)
+        free_len = np.where(hit, np.minimum(r - 0.5 * res, c.free_range_m),
+                            np.where(np.isnan(r) | (r > 0), c.free_range_m, 0.0))
+        free_len = np.where(np.isneginf(r), 0.0, free_len).astype(np.float32)
+        ox, oy = self.origin[idx, 0], self.origin[idx, 1]
+        k = len(idx)
+        # returns: their cells, once each
+        ang = angle_min + angle_increment * np.arange(beams)
+        world = yaw[:, None] + ang[None, :]
+        rh = np.where(hit, r, 0.0)
+        hj = np.floor((x[:, None] + np.cos(world) * rh - ox[:, None]) / res).astype(np.int64)
+        hi = np.floor((y[:, None] + np.sin(world) * rh - oy[:, None]) / res).astype(np.int64)
+        ok = hit & (hi >= 0) & (hi < n) & (hj >= 0) & (hj < n)
+        hidx = (idx[:, None] * cells + hi * n + hj)[ok].astype(np.int32)
+        order = np.arange(hidx.size, dtype=np.int32)
+        self._stamp[hidx] = order
+        hidx = hidx[self._stamp[hidx] == order]
+        flat = self.logodds.reshape(-1)
+        before_hits = flat[hidx]  # the cells returns end in are not cleared by the same scan
+        # free space: every stencil cell short of the return of the beam nearest to its bearing. The beam
+        # index is unwrapped into [0, 3 turns) and looked up in each scan's free lengths repeated three
+        # times (beams a partial-FOV scanner lacks read 0 = not seen): no modulo per cell
+        period = 2 * math.pi / angle_increment  # beams per turn
+        turn = int(math.ceil(period))
+        ext = np.zeros((k, 3 * turn), np.float32)
+        for rep in range(3):
+            lo_b = rep * turn
+            ext[:, lo_b: lo_b + min(beams, turn)] = free_len[:, : min(beams, turn)]
+        start = ((yaw + angle_min) / angle_increment) % period  # [0, period)
+        shift = (2 * turn + 0.5 - start).astype(np.float32)  # rel = bearing / inc + shift: in (0, 3 turns)
+        rel = (self._bearing / angle_increment).astype(np.float32)[None, :] + shift[:, None]
+        col = rel.astype(np.int32)
+        col += (np.arange(k, dtype=np.int32) * (3 * turn))[:, None]
+        fl = ext.reshape(-1)[col]
+        free = self._dist[None, :] < fl
+        ri = np.floor((y - oy) / res).astype(np.int64)
+        rj = np.floor((x - ox) / res).astype(np.int64)
+        base = (idx * cells + ri * n + rj).astype(np.int32)
+        edge = (ri - self._reach < 0) | (ri + self._reach >= n) | (rj - self._reach < 0) | (rj + self._reach >= n)
+        if edge.any():  # a robot near its grid's edge: drop the stencil cells outside the grid
+            gi = ri[:, None] + self._di[None, :]
+            gj = rj[:, None] + self._dj[None, :]
+            free &= (gi >= 0) & (gi < n) & (gj >= 0) & (gj < n)
+        fidx = (base[:, None] + self._offset[None, :])[free]
+        v = flat[fidx] + np.float32(c.miss)
+        np.maximum(v, np.float32(c.clamp_min), out=v)
+        flat[fidx] = v
+        v = before_hits + np.float32(c.hit)
+        np.minimum(v, np.float32(c.clamp_max), out=v)
+        flat[hidx] = v
+        self.updates[idx] += 1
+
+    def occupied(self, i: int | np.ndarray | slice = slice(None)) -> np.ndarray:
+        out: np.ndarray = self.logodds[i] >= self.cfg.occupied_logodds
+        return out

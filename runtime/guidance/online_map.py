@@ -127,8 +127,9 @@ class OnlineMap:
         np.add(by, y, out=by)
         n, res = self.n, self.res
         ox, oy = float(self.origin[0]), float(self.origin[1])
-        uj = (bx[keep] - ox) / res
-        ui = (by[keep] - oy) / res
+        kf = keep.ravel()
+        uj = (bx.ravel().compress(kf) - ox) / res  # compress = boolean indexing with less overhead
+        ui = (by.ravel().compress(kf) - oy) / res
         # every free sample lies within free_range_m of the robot: when that square (plus a cell) is inside
         # the grid, no per-sample bounds test is needed; for u >= 0 truncation is floor
         reach = c.free_range_m / res
@@ -137,7 +138,7 @@ class OnlineMap:
             idx = ui.astype(np.int64) * n + uj.astype(np.int64)
         else:
             ok = (ui >= 0) & (ui < n) & (uj >= 0) & (uj < n)
-            idx = ui[ok].astype(np.int64) * n + uj[ok].astype(np.int64)
+            idx = ui.compress(ok).astype(np.int64) * n + uj.compress(ok).astype(np.int64)
         lo = self.logodds
         flat = lo.ravel()
         flat[idx] += np.float32(c.miss)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import itertools
 import os
+from collections.abc import Callable
 from typing import Any
 
 import can
@@ -31,6 +32,7 @@ from hdlrm.runtime.drivers.odrive.diff_drive import wheel_speeds
 from hdlrm.runtime.policies.base import load_policy
 from hdlrm.sim_bridge.bullet.bridge import BridgeSim
 from hdlrm.sim_bridge.bullet.sim_in_the_loop import run_episodes as run_loop_episodes
+from hdlrm.sim_bridge.fast.guidance import GUIDANCE_MODES, RobotView, SimGuidance, SimGuidanceConfig
 from hdlrm.sim_bridge.fast.vec_env import episode_seed
 from hdlrm.sim_bridge.task.metrics import EpisodeRecord
 from hdlrm.sim_bridge.worlds import ENV_TYPES, WorldConfig, default_config, make_scenario
@@ -41,9 +43,14 @@ _channels = itertools.count()
 
 def run_pybullet(policy_spec: str, env_type: str, episodes: int, seed: int = 0, *, physics_hz: float = 240.0,
                  sensor_hz: float = 30.0, shield: ShieldParams | None = None,
-                 world_config: WorldConfig | None = None) -> list[EpisodeRecord]:
+                 world_config: WorldConfig | None = None, guidance: str = "none",
+                 guidance_cfg: SimGuidanceConfig | None = None,
+                 on_step: Callable[[dict[str, Any]], None] | None = None) -> list[EpisodeRecord]:
     """``shield``: put a Q-value policy behind the runtime's safety shield (the same ShieldedPolicy as the
-    fast simulator and the robot); ``world_config``: overrides of the world type's config (crowd density...)."""
+    fast simulator and the robot); ``world_config``: overrides of the world type's config (crowd density...);
+    ``guidance`` "map" / "online": the fast simulator's guidance (:class:`SimGuidance`, same code and
+    parameters) on the bridge's scans and odometry, so every policy drives to sub-goals as in ``--backend
+    fast``; ``on_step``: called with each observation the policy is given (tests)."""
     robot = default_config(env_type).robot
     policy: Any = load_policy(policy_spec, robot=robot)
     if shield is not None:
@@ -56,6 +63,8 @@ def run_pybullet(policy_spec: str, env_type: str, episodes: int, seed: int = 0, 
     bus = can.Bus(interface="virtual", channel=f"hdlrm-pb-{os.getpid()}-{next(_channels)}")
     bridge: BridgeSim | None = None
     records = []
+    guide = SimGuidance(guidance, 1, guidance_cfg)
+    view: RobotView | None = None
     try:
         for k in range(episodes):
             sc = make_scenario(env_type, episode_seed("eval", seed, k), world_config)
@@ -68,6 +77,9 @@ def run_pybullet(policy_spec: str, env_type: str, episodes: int, seed: int = 0, 
             binner = ScanBinner(scan_spec, lid.beams, lid.angle_min, lid.angle_increment)
             history = ScanHistory(scan_spec)
             policy.reset(1)
+            if view is None:
+                view = RobotView(lid, state_spec, period)
+            view.start(sc)
             next_act = 0.0
             depth = rgb = None
             while bridge.done is None:
@@ -92,7 +104,11 @@ def run_pybullet(policy_spec: str, env_type: str, episodes: int, seed: int = 0, 
                     "range_min": np.float64(lid.range_min), "range_max": np.float64(lid.range_max),
                     OBS_TIME: float(bridge.episode_t),
                 }
-                act = policy.act({**raw, **obs})
+                view.observe(st.x, st.y, st.yaw, st.v, st.omega, frame.ranges)
+                seen = guide.apply(view, {**raw, **obs})  # "none": as given
+                if on_step is not None:
+                    on_step(seen)
+                act = policy.act(seen)
                 left, right = wheel_speeds(float(act.v[0]), float(act.omega[0]), drive)
                 bridge.axes[0].direct_command(left, bridge.t)
                 bridge.axes[1].direct_command(right, bridge.t)
@@ -112,11 +128,15 @@ def _check_env_type(env_type: str) -> None:
 
 
 def evaluate_pybullet(policy_spec: str, env_type: str, episodes: int, seed: int = 0, *,
-                      shield: ShieldParams | None = None,
-                      world_config: WorldConfig | None = None) -> list[EpisodeRecord]:
-    """Entry point ``hdlrm.sim_backends:eval.pybullet`` (``hdlrm-eval --backend pybullet``)."""
+                      shield: ShieldParams | None = None, world_config: WorldConfig | None = None,
+                      guidance: str = "none") -> list[EpisodeRecord]:
+    """Entry point ``hdlrm.sim_backends:eval.pybullet`` (``hdlrm-eval --backend pybullet``); ``guidance``
+    none / map / online as for the fast backend."""
     _check_env_type(env_type)
-    return run_pybullet(policy_spec, env_type, episodes, seed, shield=shield, world_config=world_config)
+    if guidance not in GUIDANCE_MODES:
+        raise SimError(f"unknown guidance '{guidance}' (choose from {', '.join(GUIDANCE_MODES)})")
+    return run_pybullet(policy_spec, env_type, episodes, seed, shield=shield, world_config=world_config,
+                        guidance=guidance)
 
 
 def evaluate_loop(policy_spec: str, env_type: str, episodes: int, seed: int = 0, *,

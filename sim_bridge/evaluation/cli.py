@@ -212,7 +212,7 @@ def _parser() -> argparse.ArgumentParser:
                    "(sensors, decisions, commands, CAN, labels, outcome; docs/recording.md)")
     p.add_argument("--guidance", default="none", choices=list(GUIDANCE_MODES),
                    help="none: the policy sees the goal (default); map: sub-goals along a path planned on the "
-                        "world's true occupancy grid; online: on a map built from the scans (fast and loop backends)")
+                        "world's true occupancy grid; online: on a map built from the scans (every backend)")
     p.add_argument("--lookahead", type=float, default=SimGuidanceConfig.lookahead_m,
                    help="sub-goal distance along the path, m (default %(default)s)")
     p.add_argument("--shield", default="off", choices=["on", "off"],
@@ -290,10 +290,6 @@ def main(argv: Sequence[str] | None = None) -> int:
                                     trace_seeds=range(3) if args.plot and t == types[0] else (),
                                     guidance=args.guidance, guidance_cfg=gcfg, world_config=world_cfgs[t])
                 traces[label].update(tr)
-            elif args.guidance != "none" and args.backend != "loop":
-                print(f"hdlrm-eval: --guidance {args.guidance} is implemented for the fast and loop backends",
-                      file=sys.stderr)
-                return EXIT_BAD_INPUT
             else:
                 try:
                     recs = run_backend(args.policy, t, args.episodes, args.seed, args.backend,

@@ -329,6 +329,40 @@ class SimGuidance:
         return out
 
 
+class RobotView:
+    """One robot outside the fast simulator (pybullet) as the batch of one that :meth:`SimGuidance.apply`
+    reads: ``start(scenario)`` at each episode, ``observe(x, y, yaw, v, omega, ranges)`` every control
+    step, then ``guidance.apply(view, obs)``. The same guidance code and parameters as the fast simulator,
+    so a scenario's sub-goals differ only by where physics put the robot."""
+
+    n_envs = 1
+
+    def __init__(self, lidar: Any, state_spec: Any, control_period_s: float):
+        self.lidar, self.state_spec, self.control_period_s = lidar, state_spec, float(control_period_s)
+        self.pose, self.vel, self.goal = np.zeros((1, 3)), np.zeros((1, 2)), np.zeros((1, 2))
+        self.ep_seed = np.full(1, -1, np.int64)
+        self.steps = np.zeros(1)
+        self._last_lidar = np.full((1, lidar.beams), np.inf, np.float32)
+        self._scenario: Scenario | None = None
+
+    def start(self, sc: Scenario) -> None:
+        self._scenario = sc
+        self.ep_seed[0] = sc.seed
+        self.goal[0] = sc.goal
+        self.steps[0] = -1  # observe() counts the episode's control steps from 0
+
+    def observe(self, x: float, y: float, yaw: float, v: float, omega: float, ranges: np.ndarray) -> None:
+        self.pose[0] = (x, y, yaw)
+        self.vel[0] = (v, omega)
+        self._last_lidar[0] = ranges
+        self.steps[0] += 1
+
+    def scenario(self, i: int) -> Scenario:
+        if self._scenario is None:
+            raise RuntimeError("call start(scenario) first")
+        return self._scenario
+
+
 class GuidedVecEnv:
     """A VecNavSim whose observations carry sub-goals (training and validation with guidance).
 

@@ -209,6 +209,8 @@ class ControlLoop:
         self.cycle_tap: Callable[[CycleResult], None] | None = None
         if hasattr(motors, "min_command_interval_s"):  # Set_Input_Vel at most at the control rate
             motors.min_command_interval_s = command_interval(cfg, self.period_s)
+        if hasattr(motors, "max_target_age_s"):  # a velocity decided longer than the stale period ago: zero
+            motors.max_target_age_s = self.stale_s
 
     # --- lifecycle ---------------------------------------------------------------------------------------
     def start(self, t: float | None = None) -> bool:
@@ -738,6 +740,11 @@ class ControlLoop:
                 reasons.append(StopReason.COLLISION_GUARD)
             if invalid_share > self.inputs.cone_max_invalid_fraction:
                 reasons.append(StopReason.INVALID_SCAN)
+        # the loop may have been paused (SIGSTOP, a long GC) while this cycle computed, before anything noticed
+        # the gap: a command worked out from samples before a gap must not go out after it (it would drive
+        # on stale data until the next cycle). Checked again here, as close to the send as the cycle allows.
+        if StopReason.STALL not in reasons and (self._note_activity(self.clock()) or self._stalled(now, odom)):
+            reasons.append(StopReason.STALL)
         v, w = apply_stops(v_pol, w_pol, reasons)
         smoothed = False
         with self._state_lock:  # stops bypass the smoother: zero at once (v only, for a linear-only stop)

@@ -85,7 +85,11 @@ def test_sigstop_then_sigcont_holds_until_fresh_samples(tmp_path):
         assert first == {0: 0.0, 1: 0.0}, after[:6]
         assert moving_again(), "never drove again on fresh samples"
         # no motion on the backlog delivered right after the pause: held for a control period after the gap
-        # was noticed (without the stall rule the backlog drives within milliseconds of SIGCONT)
+        # was noticed (without the stall rule the backlog drives within milliseconds of SIGCONT). The gap is
+        # noticed after SIGCONT (t_cont is read before the signal) and motion needs samples that arrived a
+        # control period after that, so load only makes the first motion later, never earlier. (The one
+        # failure of this bound, at load ~6, was a command worked out before the pause by a cycle that
+        # SIGSTOP caught mid-way and sent after SIGCONT: fixed in the runtime, tests/runtime/test_stall_lock.py.)
         moving = [t for t, _, v in after if v != 0.0]
         print(f"first zero {after[0][0] - t_cont:.3f} s, first motion {moving[0] - t_cont:.3f} s after SIGCONT")
         assert moving and moving[0] - t_cont >= 0.095, (moving[0] - t_cont, after[:8])  # gap_until >= SIGCONT + 0.1 s

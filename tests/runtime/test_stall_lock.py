@@ -12,7 +12,7 @@ from __future__ import annotations
 import threading
 
 import pytest
-from helpers.loop_rig import make_rig
+from helpers.loop_rig import make_rig, scan_msg
 
 from hdlrm.runtime.control.loop import _Odom
 
@@ -52,3 +52,80 @@ def test_stalled_waits_for_the_tick_and_sees_its_new_gap(rig):
     assert loop._gap_until == 20.0  # the second stall's hold survives
     # samples after the second gap clear it
     assert loop._stalled(21.0, _Odom(0.0, 0.0, 0.0, 0.0, 0.0, t=21.0)) is False and loop._gap_until is None
+
+
+class _PausedMidCycle:
+    """Wraps a policy: the first ``pauses`` inferences take ``pause_s`` (the process stopped mid-cycle)."""
+
+    def __init__(self, inner, clock, pause_s: float, pauses: int = 1):
+        self.inner, self.clock, self.pause_s, self.pauses = inner, clock, pause_s, pauses
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def act(self, obs):
+        if self.pauses > 0:
+            self.pauses -= 1
+            self.clock.t += self.pause_s  # nothing else runs meanwhile: no tick, no other cycle
+        return self.inner.act(obs)
+
+
+def test_a_command_worked_out_before_a_pause_is_not_sent_after_it(tmp_path):
+    """SIGSTOP can land inside a cycle, after its samples were judged fresh and before its command is sent.
+    The command must not go out after the pause as if nothing happened: the cycle notices the gap itself
+    and holds the robot (``stall``) until samples that arrived after the gap."""
+    from helpers.loop_rig import goal_msg, odom_msg
+
+    from hdlrm.runtime.config import RuntimeConfig
+
+    cfg = RuntimeConfig()
+    cfg.shield.enabled = False
+    r = make_rig(tmp_path, cfg)
+    try:
+        r.loop.on_goal(goal_msg(5.0, 0.0))
+        assert r.step(0.1).v == 0.4
+        r.loop.policy = _PausedMidCycle(r.loop.policy, r.clock, 1.0)
+        r.clock.t += 0.1
+        r.loop.on_odom(odom_msg())
+        res = r.loop.on_scan(scan_msg())  # its inference "takes" 1 s
+        r.nodes.process()
+        assert res.v_policy == 0.4 and "stall" in res.reasons and (res.v, res.omega) == (0.0, 0.0)
+        assert r.wheel_vel() == (0.0, 0.0) and r.loop.stalls == 1
+        # samples that arrived right after the pause, within a period of it being noticed: still held
+        r.clock.t += 0.05
+        assert "stall" in r.step(0.0).reasons
+        r.clock.t += 0.1
+        assert r.step(0.0).v == 0.4  # fresh ones drive again
+    finally:
+        r.close()
+
+
+def test_the_driver_never_sends_a_velocity_decided_longer_ago_than_the_stale_period(tmp_path):
+    """Defence in depth for a thread stopped inside a send (e.g. the watchdog tick's feed, which re-sends the
+    target): a non-zero target older than the loop's stale period goes out as zero, however it is sent."""
+    from helpers.loop_rig import goal_msg
+
+    r = make_rig(tmp_path)
+    try:
+        motors = r.motors
+        assert motors.max_target_age_s == r.loop.stale_s == pytest.approx(0.3)  # set by the loop
+        r.loop.on_goal(goal_msg(5.0, 0.0))
+        r.step(0.1)
+        r.motors.feed()
+        r.nodes.process()
+        assert r.wheel_vel()[0] > 0
+        r.clock.t += 0.31  # no cycle and no tick for longer than the stale period: then the feed runs first
+        motors.feed()
+        r.nodes.process()
+        assert r.wheel_vel() == (0.0, 0.0) and motors.health()["stale_targets_zeroed"] == 1
+        assert motors.target_rev_s[0] > 0  # the target itself is kept: a fresh command replaces it
+        r.clock.t += 0.01
+        r.loop.tick()  # the loop notices the gap and holds the robot
+        assert "stall" in r.loop.last.reasons
+        # a fresh decision goes out as it is (at its next rate-limit slot; feed refreshes do not make a target fresh)
+        r.clock.t += 0.1
+        motors.command(0.2, 0.0)
+        r.nodes.process()
+        assert r.wheel_vel()[0] > 0
+    finally:
+        r.close()

@@ -12,6 +12,9 @@
   Set_Input_Vel, so a control cycle that finishes after an estop can never send a velocity after it.
 * Rate limit: cycle-driven Set_Input_Vel at most once per ``min_command_interval_s`` (the control period);
   a faster command updates the target, sent at the next slot by ``feed()``. Stops and feeds are not delayed.
+* Stale targets: a non-zero target set longer than ``max_target_age_s`` ago (the loop's stale period) goes
+  out as zero, from every path (feed, deferred slot). A thread stopped in the middle of a send (SIGSTOP, a
+  long GC pause) therefore cannot put a velocity decided before the pause on the bus after it.
 * The ODrive's own watchdog: ``arm()`` writes ``axis0.config.watchdog_timeout`` and ``enable_watchdog``
   over RxSdo and reads both back (TxSdo). With ``require_hw_watchdog`` the axes enter closed loop only after
   a good read-back (checked by ``feed()``); otherwise they are armed at once and the check is reported.
@@ -181,6 +184,11 @@ class DiffDriveMotors(MotorDriver):
         self.held = False
         # rate limit of cycle-driven commands; 0 = none (set by the control loop to its period)
         self.min_command_interval_s = 0.0
+        #: a non-zero target older than this (s since command() set it) is sent as zero; inf = no limit (set
+        #: by the control loop to its stale period)
+        self.max_target_age_s = math.inf
+        self._target_t: float | None = None
+        self.stale_targets_zeroed = 0
         self._next_slot = -math.inf
         self._pending = False
         self.sent_rev_s = (0.0, 0.0)
@@ -429,9 +437,11 @@ class DiffDriveMotors(MotorDriver):
                 self.nonfinite_commands += 1  # never on the wire: stop instead
                 v = omega = left = right = 0.0
             self.target, self.target_rev_s = (float(v), float(omega)), (left, right)
+            now = self.clock()
+            if not refresh:  # a new decision (refresh re-sends the current one: feed, hold)
+                self._target_t = now
             if not self.armed or self.estopped:
                 return False
-            now = self.clock()
             stopping = left == 0.0 and right == 0.0 and self.sent_rev_s != (0.0, 0.0)
             interval = self.min_command_interval_s
             if not (refresh or stopping) and interval > 0 and now < self._next_slot - RATE_SLOT_TOLERANCE * interval:
@@ -441,8 +451,12 @@ class DiffDriveMotors(MotorDriver):
             return self._send_target(now)
 
     def _send_target(self, now: float) -> bool:
-        """Send target_rev_s (caller holds the send lock and checked armed / not estopped)."""
+        """Send target_rev_s (caller holds the send lock and checked armed / not estopped); zero instead if
+        held, or if a non-zero target is older than max_target_age_s (read right before the send)."""
         left, right = (0.0, 0.0) if self.held else self.target_rev_s
+        if (left or right) and self._target_t is not None and self.clock() - self._target_t > self.max_target_age_s:
+            left = right = 0.0
+            self.stale_targets_zeroed += 1
         ok = self._send_all(
             [od.encode_set_input_vel(self.left.node_id, left), od.encode_set_input_vel(self.right.node_id, right)]
         )
@@ -481,9 +495,10 @@ class DiffDriveMotors(MotorDriver):
             elif self.cfg.rearm_idle_axes and self.armed and (idle := self._idle_axes()):
                 if self.last_arm_t is None or self.clock() - self.last_arm_t >= self.cfg.rearm_idle_after_s:
                     log.warning("axis %s reports IDLE while driving (rebooted?): re-arming", idle)
-                    target = self.target
+                    target, decided = self.target, self._target_t
                     self.arm()
                     self.command(*target)
+                    self._target_t = decided  # re-sent, not decided anew: it ages as before
             self._check_watchdog()
             if (not self.armed and self.hw_watchdog == "failed" and self.bus_ok and not self.estopped
                     and self.clock() >= self._next_wd_retry):
@@ -690,6 +705,7 @@ class DiffDriveMotors(MotorDriver):
                 "held_zero": self.held,
                 "commands_deferred": self.commands_deferred,
                 "nonfinite_commands": self.nonfinite_commands,
+                "stale_targets_zeroed": self.stale_targets_zeroed,
                 "hw_watchdog": {
                     "state": self.hw_watchdog,
                     "timeout_s": self.hw_watchdog_timeout_s,

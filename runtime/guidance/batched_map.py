@@ -22,11 +22,28 @@ within 7 cm of the robot), and all beams are used (no thinning to ``max_beams``)
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
 from hdlrm.runtime.guidance.costmap import GridGeometry
 from hdlrm.runtime.guidance.online_map import OnlineMapConfig
+
+#: Free lengths are rounded down to this (the per-bin count table's step).
+_STEP_M = 0.01
+
+
+@dataclass(frozen=True)
+class _Stencil:
+    """The free-space stencil sorted by bearing bin (one per beam of a full turn at one angle increment)."""
+
+    turn: int  # bins (beams per full turn)
+    levels: int  # free-length levels of the count table
+    count: np.ndarray  # (turn, levels): cells of the bin closer than level * _STEP_M
+    bin_start: np.ndarray  # first stencil index of each bin (cells sorted by bin, then distance)
+    offset: np.ndarray  # flat offset of each cell within a grid
+    di: np.ndarray
+    dj: np.ndarray
 
 
 class BatchedOnlineMap:
@@ -51,8 +68,28 @@ class BatchedOnlineMap:
         self._dist = dist[keep].astype(np.float32)
         self._bearing = np.arctan2(self._di, self._dj)  # world bearing of each stencil cell, radians
         self._reach = rc
+        self._stencils: dict[float, _Stencil] = {}
         if n * self.size * self.size >= 2**31:
             raise ValueError(f"{n} maps of {self.size} x {self.size} cells exceed int32 indexing")
+
+    def _sorted_stencil(self, angle_increment: float) -> _Stencil:
+        st = self._stencils.get(angle_increment)
+        if st is None:
+            turn = max(1, int(round(2 * math.pi / angle_increment)))
+            q = np.floor(self._bearing / angle_increment + 0.5).astype(np.int64) % turn
+            order = np.lexsort((self._dist, q))
+            bins = np.arange(turn)
+            qs, ds = q[order], self._dist[order].astype(np.float64)
+            levels = int(math.ceil(self.cfg.free_range_m / _STEP_M)) + 2
+            # count[q, l] = cells of bin q closer than l * STEP_M
+            count = np.zeros((turn, levels), np.int64)
+            lv = np.minimum(np.floor(ds / _STEP_M).astype(np.int64) + 1, levels - 1)  # first level that frees it
+            np.add.at(count, (qs, lv), 1)
+            count = np.cumsum(count, axis=1)
+            st = _Stencil(turn, levels, count, np.searchsorted(qs, bins).astype(np.int64),
+                          self._offset[order].astype(np.int64), self._di[order], self._dj[order])
+            self._stencils[angle_increment] = st
+        return st
 
     @property
     def n(self) -> int:
@@ -124,31 +161,34 @@ class BatchedOnlineMap:
         hidx = hidx[self._stamp[hidx] == order]
         flat = self.logodds.reshape(-1)
         before_hits = flat[hidx]  # the cells returns end in are not cleared by the same scan
-        # free space: every stencil cell short of the return of the beam nearest to its bearing. The beam
-        # index is unwrapped into [0, 3 turns) and looked up in each scan's free lengths repeated three
-        # times (beams a partial-FOV scanner lacks read 0 = not seen): no modulo per cell
-        period = 2 * math.pi / angle_increment  # beams per turn
-        turn = int(math.ceil(period))
-        ext = np.zeros((k, 3 * turn), np.float32)
-        for rep in range(3):
-            lo_b = rep * turn
-            ext[:, lo_b: lo_b + min(beams, turn)] = free_len[:, : min(beams, turn)]
-        start = ((yaw + angle_min) / angle_increment) % period  # [0, period)
-        shift = (2 * turn + 0.5 - start).astype(np.float32)  # rel = bearing / inc + shift: in (0, 3 turns)
-        rel = (self._bearing / angle_increment).astype(np.float32)[None, :] + shift[:, None]
-        col = rel.astype(np.int32)
-        col += (np.arange(k, dtype=np.int32) * (3 * turn))[:, None]
-        fl = ext.reshape(-1)[col]
-        free = self._dist[None, :] < fl
+        # free space: every stencil cell short of the return of the beam nearest to its bearing. The stencil
+        # is sorted by bearing bin (one per beam of a full turn), then distance, so the free cells of a beam
+        # are a prefix of its bin: one searchsorted of all (robot, beam) free lengths gives them, and only
+        # free cells are expanded into indices (the robot's heading is rounded to whole beams)
+        st = self._sorted_stencil(angle_increment)
+        turn = st.turn
+        shift = np.round((yaw + angle_min) / angle_increment).astype(np.int64) % turn
+        beam_of_bin = (np.arange(turn)[None, :] - shift[:, None]) % turn  # (k, turn)
+        fl = np.where(beam_of_bin < beams, np.take_along_axis(free_len, np.minimum(beam_of_bin, beams - 1), axis=1),
+                      0.0)
+        # cells of bin q with distance < its free length, from the per-bin table of counts (free lengths
+        # rounded down to STEP_M: a cell is never cleared beyond the return)
+        level = np.minimum((fl * (1.0 / _STEP_M)).astype(np.int64), st.levels - 1)
+        count = st.count[np.arange(turn)[None, :], level].ravel()
+        begin = np.broadcast_to(st.bin_start[None, :], (k, turn)).ravel()
+        total = int(count.sum())
         ri = np.floor((y - oy) / res).astype(np.int64)
         rj = np.floor((x - ox) / res).astype(np.int64)
-        base = (idx * cells + ri * n + rj).astype(np.int32)
+        base = idx * cells + ri * n + rj
+        first = np.cumsum(count) - count
+        pos = np.arange(total) + np.repeat(begin - first, count)  # index into the sorted stencil
+        fidx = st.offset[pos] + np.repeat(np.repeat(base, turn), count)
         edge = (ri - self._reach < 0) | (ri + self._reach >= n) | (rj - self._reach < 0) | (rj + self._reach >= n)
         if edge.any():  # a robot near its grid's edge: drop the stencil cells outside the grid
-            gi = ri[:, None] + self._di[None, :]
-            gj = rj[:, None] + self._dj[None, :]
-            free &= (gi >= 0) & (gi < n) & (gj >= 0) & (gj < n)
-        fidx = (base[:, None] + self._offset[None, :])[free]
+            who = np.repeat(np.repeat(np.arange(k), turn), count)
+            gi = ri[who] + st.di[pos]
+            gj = rj[who] + st.dj[pos]
+            fidx = fidx[(gi >= 0) & (gi < n) & (gj >= 0) & (gj < n)]
         v = flat[fidx] + np.float32(c.miss)
         np.maximum(v, np.float32(c.clamp_min), out=v)
         flat[fidx] = v

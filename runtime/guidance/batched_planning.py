@@ -34,7 +34,8 @@ _hypot = np.frompyfunc(math.hypot, 2, 1)  # math.hypot element-wise: np.hypot di
 
 def distance_fields(blocked: np.ndarray, cost: np.ndarray, goal_cells: np.ndarray,
                     stop_cells: np.ndarray | None = None, stop_margin: float = 0.0, delta: float = DELTA,
-                    max_iterations: int = 1_000_000, toward_stop: bool = False) -> np.ndarray:
+                    max_iterations: int = 1_000_000, toward_stop: bool = False,
+                    scratch: WaveScratch | None = None) -> np.ndarray:
     """Distance fields of B grids: ``blocked`` (B, H, W) bool, ``cost`` (B, H, W) >= 1, ``goal_cells`` (B, 2)
     (row, col; free and inside, the caller checks), optional ``stop_cells`` (B, 2) (row, col, or -1 for
     "no early stop"). Returns (B, H, W) float64, inf where unreached or, with an early stop, not final:
@@ -44,16 +45,19 @@ def distance_fields(blocked: np.ndarray, cost: np.ndarray, goal_cells: np.ndarra
     admissible and consistent, as every step costs at least its length). The distances that are final are
     the same, but the wave stops after sweeping an ellipse around goal and robot instead of a disc around
     the goal: far fewer cells and buckets when the robot sees the goal across open (or unknown) space.
-    Cells whose distance + straight-line distance exceeds the stopping bound are inf."""
+    Cells whose distance + straight-line distance exceeds the stopping bound are inf.
+
+    ``scratch``: reuse the work arrays of earlier calls (a simulator replanning every step: fresh arrays of
+    a few MB cost page faults on every call); not shared between threads."""
     nb, h, w = blocked.shape
     stride = w + 2
     cells = (h + 2) * stride
-    half = np.full((nb, h + 2, w + 2), np.inf, np.float64)
+    ws = scratch if scratch is not None else WaveScratch()
+    half, dist, stamp, hflat = ws.arrays(nb, h, w)
     half[:, 1:-1, 1:-1] = np.where(blocked, np.inf, 0.5 * cost)
-    half_f = half.ravel()
+    half_f = half.reshape(-1)
     offs = _OFFS[:, 0] * stride + _OFFS[:, 1]
-    dist = np.full(half_f.size, np.inf)
-    stamp = np.zeros(half_f.size, np.int64)
+    dist.fill(np.inf)
     base = np.arange(nb, dtype=np.int64) * cells
     g = np.asarray(goal_cells, np.int64)
     start = base + (g[:, 0] + 1) * stride + g[:, 1] + 1
@@ -63,12 +67,15 @@ def distance_fields(blocked: np.ndarray, cost: np.ndarray, goal_cells: np.ndarra
         s = np.asarray(stop_cells, np.int64)
         ok = (s[:, 0] >= 0) & (s[:, 0] < h) & (s[:, 1] >= 0) & (s[:, 1] < w)
         stop = np.where(ok, base + (s[:, 0] + 1) * stride + s[:, 1] + 1, -1)
-    hflat = np.zeros(half_f.size)
     if toward_stop and stop_cells is not None:
         s = np.asarray(stop_cells, np.int64)
-        ii, jj = np.mgrid[-1: h + 1, -1: w + 1]
-        for b in np.nonzero(stop >= 0)[0]:
-            hflat[b * cells: (b + 1) * cells] = np.hypot(ii - s[b, 0], jj - s[b, 1]).ravel()
+        table = ws.hypot_table(h, w)  # table[a, b] = hypot(a - (h + 1), b - (w + 1))
+        for b in range(nb):
+            if stop[b] >= 0:  # padded cell (r, c) of grid b: hypot(r - 1 - s_r, c - 1 - s_c)
+                r0, c0 = h - s[b, 0], w - s[b, 1]
+                hflat[b * cells: (b + 1) * cells] = table[r0: r0 + h + 2, c0: c0 + w + 2].reshape(-1)
+            else:
+                hflat[b * cells: (b + 1) * cells] = 0.0
     settled_below = np.full(nb, np.inf)
     live = np.ones(nb, bool)
     # grids without an early stop look at a padding cell (inf): they end only when their wave runs out
@@ -80,7 +87,7 @@ def distance_fields(blocked: np.ndarray, cost: np.ndarray, goal_cells: np.ndarra
             break
         grid = pending // cells
         dp = dist[pending]
-        key = dp + hflat[pending] if toward_stop else dp
+        key = dp + hflat[pending] if toward_stop and stop_cells is not None else dp
         lo.fill(np.inf)
         np.minimum.at(lo, grid, key)
         ended = live & (dist[stop_at] + stop_margin <= lo)
@@ -106,8 +113,38 @@ def distance_fields(blocked: np.ndarray, cost: np.ndarray, goal_cells: np.ndarra
     out = dist.reshape(nb, h + 2, w + 2)[:, 1:-1, 1:-1].copy()
     hh = hflat.reshape(nb, h + 2, w + 2)[:, 1:-1, 1:-1]
     for b in np.nonzero(np.isfinite(settled_below))[0]:
-        out[b][out[b] + hh[b] > settled_below[b]] = np.inf
+        trim = out[b] + hh[b] if toward_stop and stop_cells is not None else out[b]
+        out[b][trim > settled_below[b]] = np.inf
     return out
+
+
+class WaveScratch:
+    """Work arrays for :func:`distance_fields`, kept between calls of the same (or a smaller) size."""
+
+    def __init__(self) -> None:
+        self._size = 0
+        self._half = self._dist = self._hflat = np.zeros(0)
+        self._stamp = np.zeros(0, np.int64)
+        self._tables: dict[tuple[int, int], np.ndarray] = {}
+
+    def arrays(self, nb: int, h: int, w: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(half costs (nb, h + 2, w + 2) with an inf ring, dist, stamp, hflat), the last three flat."""
+        size = nb * (h + 2) * (w + 2)
+        if size > self._size:
+            self._half, self._dist, self._hflat = np.empty(size), np.empty(size), np.empty(size)
+            self._stamp = np.empty(size, np.int64)
+            self._size = size
+        half = self._half[:size].reshape(nb, h + 2, w + 2)
+        half[:, 0, :] = half[:, -1, :] = np.inf
+        half[:, :, 0] = half[:, :, -1] = np.inf
+        return half, self._dist[:size], self._stamp[:size], self._hflat[:size]
+
+    def hypot_table(self, h: int, w: int) -> np.ndarray:
+        t = self._tables.get((h, w))
+        if t is None:
+            a, b = np.mgrid[0: 2 * h + 3, 0: 2 * w + 3]
+            t = self._tables[(h, w)] = np.hypot(a - (h + 1), b - (w + 1))
+        return t
 
 
 def pooled_costmaps(occupied: np.ndarray, factor: int, robot_radius_cells: float, inflation_cells: float,

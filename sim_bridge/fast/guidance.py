@@ -40,6 +40,7 @@ from hdlrm.runtime.contract.observation import build_state
 from hdlrm.runtime.guidance.batched_map import BatchedOnlineMap
 from hdlrm.runtime.guidance.batched_planning import (
     FieldStack,
+    WaveScratch,
     distance_fields,
     path_blocked,
     pooled_costmaps,
@@ -132,8 +133,9 @@ class SimGuidanceConfig:
     #: online map side. Smaller than the runtime's 40 m (the worlds are < 15 m across; a map centred on the
     #: start covers them, and the planner searches the unknown space around them too)
     online_size_m: float = 24.0
-    #: online: at most this many replans per vector step over all envs (forced ones first)
-    max_replans_per_step: int = 4
+    #: online: at most this many periodic replans per vector step over all envs (forced ones always run:
+    #: first plan, re-centred map, off the field, path blocked); the rest wait for the next period
+    max_replans_per_step: int = 64
     online_map: OnlineMapConfig = field(default_factory=OnlineMapConfig)
 
 
@@ -166,6 +168,7 @@ class SimGuidance:
         self._plan_recentre = np.zeros(n_envs, np.int64)
         self._has_plan = np.zeros(n_envs, bool)
         self._held = np.zeros((n_envs, 2))  # online: the last tick's sub-goal (or the goal: no path)
+        self._wave = WaveScratch()
         self._clock = 0  # apply() calls = control steps: the guidance ticks every tick_steps of them
 
     @property
@@ -242,7 +245,7 @@ class SimGuidance:
             return
         sel = np.array(rows)
         dist = distance_fields(blocked[sel], cost[sel], np.array(goals), np.array(stops), stop_margin=3.0 / cres,
-                               toward_stop=True)
+                               toward_stop=True, scratch=self._wave)
         for r, k in enumerate(rows):
             i = int(idx[k])
             self.fields.set(i, dist[r], occ[k], (float(m.origin[i, 0]), float(m.origin[i, 1])), cres, goals[r],
@@ -275,13 +278,19 @@ class SimGuidance:
         nofield = self._has_plan[idx] & ~self.fields.valid[idx] & ~forced
         why[nofield] = "no_path"  # the last replan found no path: the runtime retries every tick
         forced |= nofield
+        # periodic replans on a clock shared by all envs (every replan_period_s; a plan at least half a period
+        # old is renewed), so they run as one wavefront: a wave costs about as many vector steps for 1 env as
+        # for 16 (docs/guidance.md); plans stay 0.5-1.5 s old, 1 s on average, as the runtime's
         age = steps[idx] - self._plan_step[idx]
-        due = ~forced & (age * self._dt >= self.cfg.replan_period_s - 1e-9)
+        period = max(1, int(round(self.cfg.replan_period_s / self._dt)))
+        due = np.zeros(len(idx), bool)
+        if self._clock % period == 0:
+            due = ~forced & (age * self._dt >= 0.5 * self.cfg.replan_period_s - 1e-9)
         why[due] = "period"
-        order = np.concatenate([np.nonzero(forced)[0], np.nonzero(due)[0][np.argsort(-age[due], kind="stable")]])
+        periodic = np.nonzero(due)[0][np.argsort(-age[due], kind="stable")]
         budget = max(0, self.cfg.max_replans_per_step - self._replans_this_step)
-        take, wait = order[:budget], order[budget:]
-        self.deferred += len(wait)
+        take = np.concatenate([np.nonzero(forced)[0], periodic[:budget]])  # forced ones always run
+        self.deferred += max(0, len(periodic) - budget)
         for k in take:
             self.triggers[str(why[k])] += 1
         if len(take):

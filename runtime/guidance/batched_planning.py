@@ -112,9 +112,9 @@ def distance_fields(blocked: np.ndarray, cost: np.ndarray, goal_cells: np.ndarra
         pending = pending[stamp[pending] == k]
     out = dist.reshape(nb, h + 2, w + 2)[:, 1:-1, 1:-1].copy()
     hh = hflat.reshape(nb, h + 2, w + 2)[:, 1:-1, 1:-1]
-    for g in map(int, np.nonzero(np.isfinite(settled_below))[0]):
-        trim = out[g] + hh[g] if toward_stop and stop_cells is not None else out[g]
-        out[g][trim > settled_below[g]] = np.inf
+    for gb in map(int, np.nonzero(np.isfinite(settled_below))[0]):
+        trim = out[gb] + hh[gb] if toward_stop and stop_cells is not None else out[gb]
+        out[gb][trim > settled_below[gb]] = np.inf
     return out
 
 

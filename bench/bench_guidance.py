@@ -5,12 +5,13 @@ scan -> CAN latency with and without the guidance thread running beside it.
 1. ``replan``: a 40 x 40 m indoor map at 0.1 m (a 4 x 4 grid of rooms with doors, clutter), ``--plans``
    random start / goal pairs, planned at 0.2 m (the 0.1 m map max-pooled, as the runtime does). Timed per
    plan: the replan on a changed map (inflation + pooling + distance field until the robot's cell is final
-   + 3 m; what the online map's replan costs), a new goal on a static map (that field only, the costmap
-   cached), the periodic replan on the unchanged static map after the robot drove 1 m (the field reused:
-   goal re-check, wave extended if needed, full path re-extracted), the wave grown after the robot is pushed
-   3 m off, the field over the whole map (the simulator, once per episode), and the per-tick sub-goal (a
-   short descent + line-of-sight check). Each with wall and thread CPU time (the difference is preemption
-   on a shared machine).
+   + 3 m; a new map message, or the online map's replan with a new goal), a new goal on a static map (that
+   field only, the costmap cached), the periodic replan on the unchanged static map after the robot drove
+   1 m (the field reused: goal re-check, wave extended if needed, full path re-extracted), the wave grown
+   after the robot is pushed 3 m off, the replan after new obstacles appear 2-5 m from the robot (costmap
+   rebuilt, the wave repaired: its goal side kept), the field over the whole map (the simulator, once per
+   episode), and the per-tick sub-goal (a short descent + line-of-sight check). Each with wall and thread
+   CPU time (the difference is preemption on a shared machine).
 2. ``map_update``: ``OnlineMap.update`` of a 720-beam scan of that map from random free poses (40 x 40 m at 0.1 m).
 3. ``loop``: the real ControlLoop with ``--model`` (default deploy/policy.onnx) paced at 30 Hz for
    ``--loop-s`` seconds, once alone and once with a guidance thread (static map on ``map`` plus the online
@@ -117,7 +118,7 @@ def bench_replan(rng: np.random.Generator, occ: np.ndarray, n: int) -> dict:
     """Fresh plans for random start / goal pairs (a new goal, or the online map's replan on a changed map),
     and the periodic replan on an unchanged static map after the robot moved (same goal: the field is
     reused, grown if the robot left the computed region)."""
-    full, field_only, whole, sub, same_goal, jump = Timer(), Timer(), Timer(), Timer(), Timer(), Timer()
+    full, field_only, whole, sub, same_goal, jump, repair = (Timer() for _ in range(7))
     cm = planning_costmap(occ, GEO, 0.22, 0.6, 0.2)
     nopath = 0
     for _ in range(n):
@@ -150,9 +151,21 @@ def bench_replan(rng: np.random.Generator, occ: np.ndarray, n: int) -> dict:
         x2, y2 = x + 3.0 * math.cos(ang), y + 3.0 * math.sin(ang)
         with jump:
             fp.extend_to(x2, y2)
+        # new obstacles seen near the robot (a 0.6 m box 2-5 m away: what the online map's scans add), the
+        # same goal: the costmap rebuilt and the wave repaired (its goal side kept) instead of started over
+        online = FieldPlanner(cm, g, start_xy=s)
+        occ2 = occ.copy()
+        r, a = float(rng.uniform(2.0, 5.0)), float(rng.uniform(-math.pi, math.pi))
+        bi, bj = GEO.cell_of(s[0] + r * math.cos(a), s[1] + r * math.sin(a))
+        occ2[max(0, bi - 3): bi + 3, max(0, bj - 3): bj + 3] = 100
+        with repair:
+            ok = online.repair(planning_costmap(occ2, GEO, 0.22, 0.6, 0.2), *s)
+        if not ok:
+            repair.wall.pop(), repair.cpu.pop()
     return {"grid": f"{GEO.width} x {GEO.height} at {RES} m (40 x 40 m), planning at 0.2 m (max-pooled)",
             "replan_with_costmap": full.summary(), "replan_static_costmap": field_only.summary(),
             "replan_same_goal_robot_moved_1m": same_goal.summary(), "extend_robot_pushed_3m": jump.summary(),
+            "replan_new_obstacles_near_robot_repair": repair.summary(),
             "whole_map_field": whole.summary(), "subgoal": sub.summary(), "no_path": nopath}
 
 

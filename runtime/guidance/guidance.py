@@ -282,12 +282,15 @@ class Guidance:
                 pl, rx, ry):
             t0 = time.perf_counter()
             cm = costmap()
-            if pl is not None and self._planner_key == key and pl.costmap is cm and pl.retarget((gx, gy)):
+            same_goal = pl is not None and self._planner_key == key and pl.retarget((gx, gy))
+            if same_goal and pl is not None and pl.costmap is cm:
                 # the same costmap (a static map, or an online map whose obstacles did not change) and goal:
                 # the distance field cannot have changed, only the robot moved; the wave continues from
                 # where it stopped if the robot left the computed region
                 pl.extend_to(rx, ry)
-            else:
+            elif not (same_goal and pl is not None and src == "online" and pl.repair(cm, rx, ry)):
+                # (an online map with new obstacles near the robot: the repair keeps the goal side of the
+                # wave, which those obstacles cannot change, and recomputes from there)
                 pl = FieldPlanner(cm, (gx, gy), start_xy=(rx, ry))
             self._timing(self.plan_ms, time.perf_counter() - t0)
             self._planner, self._planner_key, self._planner_t = pl, key, now

@@ -51,6 +51,17 @@ def _padded(cm: Costmap) -> tuple[np.ndarray, int]:
     return half.ravel(), w + 2
 
 
+def _dilate(mask: np.ndarray) -> np.ndarray:
+    """``mask`` grown by one cell in all 8 directions."""
+    h, w = mask.shape
+    p = np.zeros((h + 2, w + 2), bool)
+    p[1:-1, 1:-1] = mask
+    out = mask.copy()
+    for a, b in _OFFS:
+        out |= p[1 + a: h + 1 + a, 1 + b: w + 1 + b]
+    return out
+
+
 #: Delta-stepping bucket width, in cost units (one straight step on a free cell costs 1): each iteration
 #: relaxes only the pending cells within DELTA of the smallest pending distance, so a cell is expanded about
 #: once (a plain label-correcting wave re-expanded cells ~5 times on indoor maps with inflation costs).
@@ -138,6 +149,47 @@ class Wavefront:
             pending = pending.compress(stamp.take(pending) == k)
             self.iterations += 1
         self._pending = pending
+
+    def repair(self, cm: Costmap) -> None:
+        """Take a changed costmap of the same grid (the online map after new scans): keep every cell whose
+        distance cannot have changed and re-open the wave at their boundary; a following :meth:`run`
+        then gives what a fresh wave on ``cm`` would (to float rounding).
+
+        Why it is exact: let ``m`` be the smallest old distance among the changed cells and their
+        neighbours. A path that touches a changed cell first reaches one of its neighbours through
+        unchanged cells, so it costs at least ``m``; every path cheaper than ``m`` avoids the changes.
+        So the final cells below ``m`` keep their distances, and the wave continues from those of them
+        next to a reopened free cell. The scans change cells near the robot, so for a far goal most of
+        the wave (from the goal up to ``m``) is kept."""
+        old = self.costmap
+        if cm.blocked.shape != old.blocked.shape:
+            raise ValueError(f"costmap shape {cm.blocked.shape} differs from the wave's {old.blocked.shape}")
+        gi, gj = self.goal_cell
+        if cm.blocked[gi, gj]:
+            raise NoPath(f"goal cell {self.goal_cell} is blocked on the costmap")
+        changed = (cm.blocked != old.blocked) | (cm.cost != old.cost)
+        self.costmap = cm
+        self._half, _ = _padded(cm)
+        if not changed.any():
+            return
+        h, w = cm.blocked.shape
+        grid = self._dist.reshape(h + 2, w + 2)
+        dist = grid[1:-1, 1:-1]  # a view: resets below write into the wave's distances
+        touched = dist[_dilate(changed)]
+        m = float(touched.min()) if touched.size else math.inf
+        final = dist <= self.settled
+        keep = final & (dist < m)
+        if not keep[gi, gj]:  # the change is at the goal: start over
+            grid[:] = np.inf
+            dist[gi, gj] = 0.0
+            self._pending = np.array([(gi + 1) * self._stride + gj + 1], np.intp)
+            self.settled = 0.0
+            return
+        dist[~keep] = np.inf
+        boundary = keep & _dilate(~keep & ~cm.blocked)
+        bi, bj = np.nonzero(boundary)
+        self._pending = ((bi + 1) * self._stride + bj + 1).astype(np.intp)
+        self.settled = float(dist[boundary].min()) if bi.size else math.inf
 
     def field(self) -> DistanceField:
         """The distances so far on the costmap grid; cells not final yet read inf (so a reuse of the
@@ -334,6 +386,22 @@ class FieldPlanner:
             return False
         wave.run(cell, self.margin_cells)
         self.field = wave.field()
+        return True
+
+    def repair(self, cm: Costmap, x: float, y: float) -> bool:
+        """Move the field onto a changed costmap of the same grid and goal (:meth:`Wavefront.repair`),
+        covering the robot at (x, y). False (nothing changed) if the goal cell is blocked on ``cm`` or the
+        grid differs: a new planner is needed then."""
+        if cm.geometry != self.costmap.geometry or cm.blocked[self.field.goal_cell]:
+            return False
+        gr = self._goal_request_cell
+        if gr != self.field.goal_cell and not cm.blocked[gr]:
+            return False  # the goal was snapped off a blocked cell that is free now: plan to the goal itself
+        self._wave.repair(cm)
+        self.costmap = cm
+        self._vis = cm.occupied if cm.occupied is not None else cm.blocked
+        self._wave.run(self._stop_cell((x, y)), self.margin_cells)
+        self.field = self._wave.field()
         return True
 
     def path_from(self, x: float, y: float, max_length_m: float = math.inf) -> np.ndarray:

@@ -17,6 +17,7 @@ from hdlrm.runtime.config import GuidanceConfig, RuntimeConfig
 from hdlrm.runtime.control.safety import StopReason
 from hdlrm.runtime.guidance.frames import FrameError, FrameTree
 from hdlrm.runtime.guidance.guidance import Guidance, path_message
+from hdlrm.runtime.guidance.planner import FieldPlanner
 from hdlrm.runtime.guidance.service import GuidanceService
 from hdlrm.runtime.ros2 import messages as m
 from hdlrm.runtime.transport.zenoh_transport import ZenohTransport
@@ -379,11 +380,16 @@ def test_online_replans_reuse_the_field_while_the_obstacles_are_unchanged() -> N
         g.step(now=0.2 * k)
     first = g._planner
     assert first is not None and g.replans >= 1
-    replans = g.replans
+    replans, first_costmap, first_field = g.replans, first.costmap, first.field
     g.observe(0.0, 0.0, 0.0, cdr(wall_scan(2.0)))  # type: ignore[arg-type]
     g.step(now=1.0)  # periodic replan, same obstacles: the same costmap and field
     assert g.replans == replans + 1 and g._planner is first
+    assert first.costmap is first_costmap and first.field is first_field
     # returns from behind the wall (cells never seen before): new obstacles, a new costmap and field
     g.observe(0.0, 0.0, 0.0, cdr(wall_scan(3.0)))  # type: ignore[arg-type]
     sg = g.step(now=2.0)
-    assert g._planner is not first and sg is not None and sg.source == "online"
+    # the field was repaired onto the new costmap (the goal side of the wave kept), not reused as it was
+    assert g.replans == replans + 2 and g._planner is first and first.costmap is not first_costmap
+    assert sg is not None and sg.source == "online"
+    fresh = FieldPlanner(first.costmap, (4.0, 0.0), start_xy=(0.0, 0.0))
+    np.testing.assert_allclose(first.path_from(0.0, 0.0), fresh.path_from(0.0, 0.0))

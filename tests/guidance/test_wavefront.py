@@ -119,3 +119,80 @@ def test_field_planner_extends_instead_of_replanning_and_stops_near_a_blocked_ro
     assert cm.blocked[geo.cell_of(-1.0, -0.1)] and not grazing.complete and grazing.reachable(-1.0, -0.1)
     assert grazing.retarget((0.02, 3.03)) and grazing.goal == (0.02, 3.03)
     assert not grazing.retarget((0.5, 3.0))  # another cell: a new planner is needed
+
+
+def changed_costmap(cm: Costmap, seed: int, centre: tuple[int, int], radius: int = 8) -> Costmap:
+    """``cm`` with the obstacles inside a window around ``centre`` redrawn (what new scans do near the robot)."""
+    rng = np.random.default_rng(seed)
+    occ = np.asarray(cm.occupied).copy()
+    i, j = centre
+    win = occ[max(0, i - radius): i + radius, max(0, j - radius): j + radius]
+    win[:] = rng.random(win.shape) < 0.15
+    return planning_costmap(np.where(occ, 100, 0).astype(np.int8), cm.geometry, 0.12, 0.4, 0.0)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_a_repaired_wave_equals_a_fresh_one_on_the_changed_costmap(seed: int) -> None:
+    cm = random_costmap(seed, (60, 70), 0.04)
+    rng = np.random.default_rng(50 + seed)
+    goal, robot = free_cells(cm, rng, 2)
+    for full in (True, False):
+        wave = Wavefront(cm, goal)
+        wave.run(None if full else robot, 0.0 if full else 4.0)
+        new_cm = changed_costmap(cm, seed, robot)
+        if new_cm.blocked[goal]:
+            continue
+        wave.repair(new_cm)
+        fresh = Wavefront(new_cm, goal)
+        if full:
+            wave.run(None)
+            fresh.run(None)
+            a, b = wave.field().dist, fresh.field().dist
+            assert np.array_equal(np.isfinite(a), np.isfinite(b))
+            fin = np.isfinite(b)
+            np.testing.assert_allclose(a[fin], b[fin], rtol=1e-12)
+            np.testing.assert_allclose(b[fin], reference_dijkstra(new_cm, goal)[fin], rtol=1e-12)
+        else:
+            stop = robot if not new_cm.blocked[robot] else goal
+            wave.run(stop, 4.0)
+            fresh.run(stop, 4.0)
+            a, b = wave.field().dist, fresh.field().dist
+            both = np.isfinite(a) & np.isfinite(b)
+            assert both[stop] and a[stop] == pytest.approx(b[stop], rel=1e-12)
+            np.testing.assert_allclose(a[both], b[both], rtol=1e-12)
+
+
+def test_a_change_at_the_goal_starts_the_wave_over() -> None:
+    geo = GridGeometry(0.0, 0.0, 0.1, 40, 30)
+    occ = np.zeros(geo.shape, np.int8)
+    cm = planning_costmap(occ, geo, 0.12, 0.4, 0.0)
+    wave = Wavefront(cm, (15, 20))
+    wave.run(None)
+    occ[15, 23] = 100  # 3 cells from the goal: its cost changes (inflation 4 cells), it is not blocked
+    near_goal = planning_costmap(occ, geo, 0.12, 0.4, 0.0)
+    assert not near_goal.blocked[15, 20] and near_goal.cost[15, 20] != cm.cost[15, 20]
+    wave.repair(near_goal)
+    assert wave.settled == 0.0 and np.isfinite(wave.field().dist).sum() == 1  # the goal only
+    wave.run(None)
+    np.testing.assert_allclose(wave.field().dist, distance_field(near_goal, (15, 20)).dist, rtol=1e-12)
+
+
+def test_field_planner_repair_keeps_the_goal_side_of_the_wave() -> None:
+    geo = GridGeometry(0.0, 0.0, 0.1, 200, 40)
+    occ = np.zeros(geo.shape, np.int8)
+    cm = planning_costmap(occ, geo, 0.12, 0.4, 0.0)
+    fp = FieldPlanner(cm, (19.0, 2.0), start_xy=(1.0, 2.0), margin_m=0.5)
+    work = fp._wave.iterations
+    occ2 = occ.copy()
+    occ2[10:30, 25] = 100  # an obstacle seen 1.5 m ahead of the robot, 16 m from the goal
+    cm2 = planning_costmap(occ2, geo, 0.12, 0.4, 0.0)
+    assert fp.repair(cm2, 1.0, 2.0)
+    extra = fp._wave.iterations - work
+    fresh = FieldPlanner(cm2, (19.0, 2.0), start_xy=(1.0, 2.0), margin_m=0.5)
+    assert extra < 0.3 * fresh._wave.iterations  # most of the wave was kept
+    a, b = fp.path_from(1.0, 2.0), fresh.path_from(1.0, 2.0)
+    np.testing.assert_allclose(a, b)
+    assert (np.abs(a[:, 1] - 2.0) > 0.9).any()  # round the new obstacle
+    blocked_goal = np.zeros(geo.shape, np.int8)
+    blocked_goal[15:25, 185:195] = 100
+    assert not fp.repair(planning_costmap(blocked_goal, geo, 0.12, 0.4, 0.0), 1.0, 2.0)

@@ -150,10 +150,11 @@ class BatchedOnlineMap:
         k = len(idx)
         # returns: their cells, once each
         ang = angle_min + angle_increment * np.arange(beams)
-        world = yaw[:, None] + ang[None, :]
+        ca, sa = np.cos(ang), np.sin(ang)  # the beam directions turned by each yaw: no cos/sin per beam and robot
+        cy, sy = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
         rh = np.where(hit, r, 0.0)
-        hj = np.floor((x[:, None] + np.cos(world) * rh - ox[:, None]) / res).astype(np.int64)
-        hi = np.floor((y[:, None] + np.sin(world) * rh - oy[:, None]) / res).astype(np.int64)
+        hj = np.floor((x[:, None] + (cy * ca - sy * sa) * rh - ox[:, None]) / res).astype(np.int64)
+        hi = np.floor((y[:, None] + (sy * ca + cy * sa) * rh - oy[:, None]) / res).astype(np.int64)
         ok = hit & (hi >= 0) & (hi < n) & (hj >= 0) & (hj < n)
         hidx = (idx[:, None] * cells + hi * n + hj)[ok].astype(np.int32)
         order = np.arange(hidx.size, dtype=np.int32)
@@ -182,7 +183,7 @@ class BatchedOnlineMap:
         base = idx * cells + ri * n + rj
         first = np.cumsum(count) - count
         pos = np.arange(total) + np.repeat(begin - first, count)  # index into the sorted stencil
-        fidx = st.offset[pos] + np.repeat(np.repeat(base, turn), count)
+        fidx = st.offset[pos] + np.repeat(base, count.reshape(k, turn).sum(axis=1))  # pairs are robot-major
         edge = (ri - self._reach < 0) | (ri + self._reach >= n) | (rj - self._reach < 0) | (rj + self._reach >= n)
         if edge.any():  # a robot near its grid's edge: drop the stencil cells outside the grid
             who = np.repeat(np.repeat(np.arange(k), turn), count)

@@ -30,7 +30,9 @@ class Batch:
     indices: np.ndarray  # (B,) int64 slots, for priority updates
 
 
-_KEY_DTYPES = {"scan": np.float16, "state": np.float16, "image": np.uint8}
+#: "shield_mask" (hdlrm.training.shielding.MASK_KEY): the shield's (A,) candidate actions, kept as bool
+_KEY_DTYPES: dict[str, type[np.generic]] = {
+    "scan": np.float16, "state": np.float16, "image": np.uint8, "shield_mask": np.bool_}
 
 
 def _encode(key: str, x: np.ndarray) -> np.ndarray:
@@ -42,6 +44,8 @@ def _encode(key: str, x: np.ndarray) -> np.ndarray:
 def _decode(key: str, x: np.ndarray) -> np.ndarray:
     if key == "image":
         return x.astype(np.float32) * np.float32(1.0 / 255.0)
+    if x.dtype == np.bool_:
+        return x.copy()
     return x.astype(np.float32)
 
 

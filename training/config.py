@@ -21,7 +21,10 @@ from hdlrm.runtime.contract.config_loader import parse_override
 from hdlrm.runtime.contract.errors import ConfigError
 from hdlrm.runtime.contract.model_meta import SCAN_NORMALISATIONS, ImageSpec, ScanSpec, StateSpec
 
-__all__ = ["ConfigError", "HDLRMConfig", "default_actions", "parse_override"]
+__all__ = ["SHIELD_TRAINING_MODES", "ConfigError", "HDLRMConfig", "default_actions", "parse_override"]
+
+#: HDLRMConfig.shield_training values.
+SHIELD_TRAINING_MODES = ("off", "act", "act_and_target")
 
 
 def default_actions() -> tuple[tuple[float, float], ...]:
@@ -79,6 +82,13 @@ class HDLRMConfig:
     #: "mixed" = half the env slots each. Recorded in the ONNX metadata as goal_source.
     guidance: str = "none"
     guidance_lookahead_m: float = 1.5
+    #: Safety shield during training (issue 12; hdlrm.training.shielding, the runtime's
+    #: hdlrm.runtime.control.shield with the simulated robot's radius and acceleration limits, as
+    #: ``hdlrm-eval --shield on``): "off"; "act" = the agent acts through the shield (greedy: the best-Q
+    #: admissible action, or the shield's fallback; exploration: a random admissible action), and so does
+    #: validation; "act_and_target" = also the Bellman target's argmax over s' is restricted to the actions
+    #: the shield admitted at s' (masks stored in the replay buffer).
+    shield_training: str = "off"
 
     # --- schedule -----------------------------------------------------------------------------------
     #: Total environment steps (transitions over all envs).
@@ -170,6 +180,8 @@ class HDLRMConfig:
         need(self.scan_normalisation in SCAN_NORMALISATIONS, f"scan_normalisation must be one of {SCAN_NORMALISATIONS}")
         need(self.guidance in ("none", "map", "online", "mixed"), "guidance must be none, map, online or mixed")
         need(self.guidance_lookahead_m > 0, "guidance_lookahead_m must be > 0")
+        need(self.shield_training in SHIELD_TRAINING_MODES,
+             f"shield_training must be one of {', '.join(SHIELD_TRAINING_MODES)} (got '{self.shield_training}')")
         need(self.image in ("", "depth", "rgbd"), f"image must be '', 'depth' or 'rgbd' (got '{self.image}')")
         need(0 < self.gamma < 1, "gamma must be in (0, 1)")
         need(self.lr > 0 and self.batch_size >= 1, "lr > 0 and batch_size >= 1")

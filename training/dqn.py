@@ -23,6 +23,7 @@ from hdlrm.training.buffers import Batch
 from hdlrm.training.config import HDLRMConfig
 from hdlrm.training.envs import Obs
 from hdlrm.training.networks import HDLRMNet
+from hdlrm.training.shielding import MASK_KEY, TrainingShield
 
 
 def obs_to_torch(obs: Obs) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
@@ -43,14 +44,23 @@ class LossParts:
     q_sa: torch.Tensor  # (B,) detached
 
 
-def bellman_target(online: HDLRMNet, target: HDLRMNet, batch: Batch, double: bool) -> torch.Tensor:
-    """y = R + discount * Q_target(s', a*) with a* = argmax online (double) or argmax target."""
+def bellman_target(online: HDLRMNet, target: HDLRMNet, batch: Batch, double: bool,
+                   next_mask: np.ndarray | None = None) -> torch.Tensor:
+    """y = R + discount * Q_target(s', a*) with a* = argmax online (double) or argmax target; with
+    ``next_mask`` (B, A) bool (shielded targets, hdlrm.training.shielding) the argmax is taken only over the
+    actions it marks (every row marks at least one)."""
     with torch.no_grad():
         scan, state, image = obs_to_torch(batch.next_obs)
         q_next_t: torch.Tensor = target(scan, state, image)
+        excluded = None if next_mask is None else ~torch.as_tensor(next_mask, dtype=torch.bool)
         if double:
-            a_star = online(scan, state, image).argmax(dim=1, keepdim=True)
+            q_sel = online(scan, state, image)
+            if excluded is not None:
+                q_sel = q_sel.masked_fill(excluded, -torch.inf)
+            a_star = q_sel.argmax(dim=1, keepdim=True)
             q_next = q_next_t.gather(1, a_star).squeeze(1)
+        elif excluded is not None:
+            q_next = q_next_t.masked_fill(excluded, -torch.inf).max(dim=1).values
         else:
             q_next = q_next_t.max(dim=1).values
         r = torch.as_tensor(batch.rewards, dtype=torch.float32)
@@ -98,9 +108,13 @@ class DQNAgent:
         self.n_updates = 0
 
     @torch.no_grad()
-    def act(self, obs: Obs, epsilon: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-        """Epsilon-greedy actions for a batch; returns (actions, max Q per row)."""
+    def act(self, obs: Obs, epsilon: float, rng: np.random.Generator, shield: TrainingShield | None = None,
+            candidates: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Epsilon-greedy actions for a batch; returns (actions, max Q per row). With ``shield`` and its
+        ``candidates`` (N, A) for ``obs``: epsilon-greedy among the candidates (hdlrm.training.shielding)."""
         q = self.online(*obs_to_torch(obs)).numpy()
+        if shield is not None and candidates is not None:
+            return shield.act(q, candidates, epsilon, rng), q.max(axis=1)
         greedy = q.argmax(axis=1)
         n = len(greedy)
         explore = rng.random(n) < epsilon
@@ -110,7 +124,8 @@ class DQNAgent:
     def update(self, batch: Batch) -> dict[str, Any]:
         """One gradient step; returns float metrics plus ``"_td"``, the (B,) TD errors for PER priorities."""
         cfg = self.cfg
-        y = bellman_target(self.online, self.target, batch, cfg.double_dqn)
+        mask = batch.next_obs.get(MASK_KEY) if cfg.shield_training == "act_and_target" else None
+        y = bellman_target(self.online, self.target, batch, cfg.double_dqn, mask)
         parts = hdlrm_loss(self.online, y, batch, cfg.eta, cfg.loss, cfg.huber_delta)
         self.optim.zero_grad(set_to_none=True)
         parts.loss.backward()

@@ -14,10 +14,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from hdlrm.runtime.control.shield import VecShield
 from hdlrm.training.config import HDLRMConfig
 from hdlrm.training.dqn import obs_to_torch
 from hdlrm.training.envs import EnvFactory
 from hdlrm.training.networks import HDLRMNet
+from hdlrm.training.shielding import TrainingShield
 
 
 def _done_field(info: dict[str, Any], key: str, done: np.ndarray) -> np.ndarray:
@@ -50,11 +52,17 @@ def evaluate_torch(
     success = np.zeros(n)
     collision = np.zeros(n)
     timeout = np.zeros(n)
+    # shielded training is validated behind the same shield (hdlrm.training.shielding)
+    shield = TrainingShield(env, cfg.actions, cfg.control_period_s) if cfg.shield_training != "off" else None
+    cand = shield.candidates() if shield is not None else None
     net.eval()
     for _ in range(max_steps):
-        a = net(*obs_to_torch(obs)).argmax(dim=1).numpy()
+        q = net(*obs_to_torch(obs)).numpy()
+        a = q.argmax(axis=1) if cand is None else VecShield.choose(q, cand)
         obs, _, term, trunc, info = env.step(a)
         done = np.asarray(term) | np.asarray(trunc)
+        if shield is not None:
+            cand = shield.candidates(ended=done)
         new = done & ~finished
         if new.any():
             idx_done = np.nonzero(done)[0]

@@ -33,6 +33,7 @@ from hdlrm.training.dqn import DQNAgent
 from hdlrm.training.envs import EnvFactory, env_type_slots, make_fastsim, true_next_obs
 from hdlrm.training.evaluation import evaluate_torch
 from hdlrm.training.networks import build_network, count_parameters
+from hdlrm.training.shielding import MASK_KEY, TrainingShield
 
 PROGRESS_FIELDS = [
     "step",
@@ -85,6 +86,8 @@ def obs_shapes(cfg: HDLRMConfig) -> dict[str, tuple[int, ...]]:
     spec = cfg.image_spec()
     if spec is not None:
         shapes["image"] = (spec.channels, spec.height, spec.width)
+    if cfg.shield_training == "act_and_target":
+        shapes[MASK_KEY] = (len(cfg.actions),)  # the shield's candidates, for the targets' masked argmax
     return shapes
 
 
@@ -193,7 +196,8 @@ class Trainer:
         mode = "a" if resumed else "w"
         prog_f = open(self.out / "progress.csv", mode, newline="")
         eval_f = open(self.out / "eval.csv", mode, newline="")
-        prog = csv.DictWriter(prog_f, PROGRESS_FIELDS)
+        shielded = cfg.shield_training != "off"
+        prog = csv.DictWriter(prog_f, PROGRESS_FIELDS + (["shield_overrides", "shield_fallbacks"] if shielded else []))
         eval_fields = (
             ["step", "wall_s", "sr"]
             + [f"sr/{t}" for t in dict.fromkeys(cfg.env_types)]
@@ -216,6 +220,10 @@ class Trainer:
         env_seed = cfg.seed + 1000 * st.resumes
         env = self.factory(cfg, n, slots, env_seed)
         obs = env.reset(seed=env_seed)
+        # shield_training: the runtime's shield, one per env, once per env step (hdlrm.training.shielding)
+        shield = TrainingShield(env, cfg.actions, cfg.control_period_s) if shielded else None
+        store_masks = cfg.shield_training == "act_and_target"
+        cand = shield.candidates() if shield is not None else None
         nstep = NStepAccumulator(n, cfg.n_step, cfg.gamma)
         ep_ret = np.zeros(n)
         ep_len = np.zeros(n, dtype=np.int64)
@@ -238,11 +246,21 @@ class Trainer:
                 frac = st.step / cfg.total_steps
                 eps = linear(cfg.eps_start, cfg.eps_end, frac / cfg.eps_decay_fraction)
                 beta = linear(cfg.per_beta_start, cfg.per_beta_end, frac)
-                actions, _ = self.agent.act(obs, eps, self.rng)
+                actions, _ = self.agent.act(obs, eps, self.rng, shield, cand)
                 next_obs, reward, term, trunc, info = env.step(actions)
                 term, trunc = np.asarray(term, bool), np.asarray(trunc, bool)
                 done = term | trunc
                 s_next = true_next_obs(next_obs, info, done)
+                cand_next = None
+                if shield is not None:
+                    cand_next = shield.candidates(ended=done)  # for next_obs: ended rows are new episodes
+                    if store_masks and cand is not None:
+                        # s' of an ended row is its episode's last observation, which the shield never saw
+                        # (terminated: no bootstrap; truncated: the unmasked max)
+                        target_mask = cand_next.copy()
+                        target_mask[done] = True
+                        obs = {**obs, MASK_KEY: cand}
+                        s_next = {**s_next, MASK_KEY: target_mask}
                 self.replay.add(*nstep.push(obs, actions, reward, s_next, term, trunc))
                 ep_ret += reward
                 ep_len += 1
@@ -255,6 +273,7 @@ class Trainer:
                     ep_ret[done] = 0.0
                     ep_len[done] = 0
                 obs = next_obs
+                cand = cand_next
                 st.step += n
                 st.vec_steps += 1
                 bar.update(n)
@@ -296,6 +315,8 @@ class Trainer:
                         )
                     for k, vals in metrics_acc.items():
                         row[k] = round(float(np.mean(vals)), 5)
+                    if shield is not None:
+                        row.update({k: round(v, 4) for k, v in shield.rates().items()})
                     metrics_acc.clear()
                     prog.writerow(row)
                     prog_f.flush()

@@ -373,7 +373,6 @@ class SafetyShield:
     def select(self, q: np.ndarray, ranges: np.ndarray, angle_min: float, angle_increment: float, v0: float,
                w0: float, pose: tuple[float, float, float] = (0.0, 0.0, 0.0), t: float = 0.0) -> ShieldDecision:
         """Best-Q admissible action for one robot; q (A,) the policy's Q-values."""
-        p = self.p
         q = np.asarray(q, dtype=np.float64).reshape(-1)
         ok, n_moving = self.admissible(ranges, angle_min, angle_increment, v0, w0, pose, t)
         best = int(q.argmax())
@@ -385,17 +384,22 @@ class SafetyShield:
             i = int(np.where(ok, q, -np.inf).argmax())
             return ShieldDecision(i, float(self.actions[i, 0]), float(self.actions[i, 1]), i != best, False, n_ok,
                                   n_moving)
-        if p.fallback == "least_bad":
-            # the action that stays clear longest; among those, the best Q
+        cand = self.fallback_candidates()
+        i = int(np.where(cand, q, -np.inf).argmax()) if cand.any() else -1
+        if i < 0:  # brake_turn with no in-place entry in the table: brake, no turn
+            return ShieldDecision(-1, 0.0, 0.0, True, True, 0, n_moving)
+        return ShieldDecision(i, float(self.actions[i, 0]), float(self.actions[i, 1]), i != best, True, 0, n_moving)
+
+    def fallback_candidates(self) -> np.ndarray:
+        """(A,) the actions the fallback picks among (the best Q of them) after a cycle with none admissible:
+        ``least_bad``: those whose rollout stays clear longest; ``brake_turn``: the in-place entries (v = 0;
+        none in the table: empty, the shield brakes with omega = 0)."""
+        if self.p.fallback == "least_bad":
             steps = self.steps_clear
-            longest = steps == steps.max()
-            i = int(np.where(longest, q, -np.inf).argmax())
-            return ShieldDecision(i, float(self.actions[i, 0]), float(self.actions[i, 1]), i != best, True, 0,
-                                  n_moving)
-        if len(self.in_place):
-            i = int(self.in_place[q[self.in_place].argmax()])
-            return ShieldDecision(i, 0.0, float(self.actions[i, 1]), i != best, True, 0, n_moving)
-        return ShieldDecision(-1, 0.0, 0.0, True, True, 0, n_moving)
+            longest: np.ndarray = steps == steps.max()
+            return longest
+        in_place: np.ndarray = self.actions[:, 0] == 0.0
+        return in_place
 
 
 class _ScanLayout:
@@ -413,6 +417,77 @@ class _ScanLayout:
         self.breaks = np.ones(m + 1, bool)
 
 
+#: Observation key of the cycle time (s), optional; without it the shield counts control periods.
+OBS_TIME = "t"
+
+
+class VecShield:
+    """One :class:`SafetyShield` per robot of a batch (a vectorised simulator's envs, or the one robot of the
+    runtime): per-robot obstacle tracks, batched masks and best-Q choice. :class:`ShieldedPolicy` (runtime,
+    fast-sim and pybullet evaluation) and shielded training (hdlrm.training.shielding) both go through it.
+
+    Reads ``ranges`` (N, beams), ``angle_min``, ``angle_increment``, ``pose`` (N, 3), ``velocity`` (N, 2) and
+    ``t`` if given (else the calls count control periods). A robot whose pose jumps by more than
+    ``reset_jump_m`` between two calls (a new episode, an odometry reset) starts with an empty track.
+    """
+
+    def __init__(self, actions: np.ndarray | list[tuple[float, float]], params: ShieldParams | None = None,
+                 n_robots: int = 1, period_s: float = 0.1, reset_jump_m: float = 0.5):
+        self.actions = np.asarray(actions, dtype=np.float64).reshape(-1, 2)
+        self.params = params or ShieldParams()
+        self.period_s = float(period_s)
+        self.reset_jump_m = reset_jump_m
+        self.reset(n_robots)
+
+    def reset(self, n_robots: int) -> None:
+        self.shields = [SafetyShield(self.actions, self.params) for _ in range(n_robots)]
+        self.n_moving = np.zeros(n_robots, dtype=np.int64)  # moving obstacles per robot, last cycle
+        self._last_xy = np.full((n_robots, 2), np.nan)
+        self._calls = 0
+
+    def reset_tracks(self, rows: np.ndarray | None = None) -> None:
+        """Forget the obstacle tracks of every robot, or of the robots where ``rows`` (N,) is True."""
+        for i in range(len(self.shields)) if rows is None else np.flatnonzero(rows):
+            self.shields[i].reset()
+
+    def admissible(self, obs: Mapping[str, Any]) -> np.ndarray:
+        """(N, A) admissible masks for one batch of raw observations: one shield cycle per robot."""
+        ranges = np.asarray(obs["ranges"])
+        pose = np.asarray(obs["pose"], dtype=np.float64).reshape(-1, 3)
+        vel = np.asarray(obs["velocity"], dtype=np.float64).reshape(-1, 2)
+        n = len(pose)
+        if n != len(self.shields):
+            self.reset(n)
+        t = float(obs[OBS_TIME]) if OBS_TIME in obs else self._calls * self.period_s
+        self._calls += 1
+        a_min, inc = float(obs["angle_min"]), float(obs["angle_increment"])
+        jump = np.hypot(*(pose[:, :2] - self._last_xy).T) > self.reset_jump_m
+        self._last_xy = pose[:, :2].copy()
+        ok = np.empty((n, len(self.actions)), dtype=bool)
+        for i in range(n):
+            if jump[i]:
+                self.shields[i].reset()
+            ok[i], self.n_moving[i] = self.shields[i].admissible(
+                ranges[i], a_min, inc, float(vel[i, 0]), float(vel[i, 1]),
+                (float(pose[i, 0]), float(pose[i, 1]), float(pose[i, 2])), t)
+        return ok
+
+    def candidates(self, ok: np.ndarray) -> np.ndarray:
+        """(N, A) what the shield chooses among (the best Q of them) after :meth:`admissible` gave ``ok``: the
+        admissible actions, or for a robot with none its fallback's candidates
+        (:meth:`SafetyShield.fallback_candidates`; may be empty: brake_turn without in-place entries)."""
+        cand = ok.copy()
+        for i in np.flatnonzero(~ok.any(axis=1)):
+            cand[i] = self.shields[i].fallback_candidates()
+        return cand
+
+    @staticmethod
+    def choose(q: np.ndarray, cand: np.ndarray) -> np.ndarray:
+        """(N,) the best-Q candidate per robot; -1 where a row has no candidate (brake, omega = 0)."""
+        idx = np.where(cand, q, -np.inf).argmax(axis=1)
+        return np.where(cand.any(axis=1), idx, -1)
+
+
 class QPolicy(Protocol):
     """What the shield needs from a learned policy: its metadata (action table) and its Q-values."""
 
@@ -420,10 +495,6 @@ class QPolicy(Protocol):
     def meta(self) -> PolicyMetadata: ...
 
     def q_values(self, scan: np.ndarray, state: np.ndarray, image: np.ndarray | None = None) -> np.ndarray: ...
-
-
-#: Observation key of the cycle time (s), optional; without it the shield counts control periods.
-OBS_TIME = "t"
 
 
 class ShieldedPolicy:
@@ -475,41 +546,27 @@ class ShieldedPolicy:
     def reset(self, n_envs: int) -> None:
         if hasattr(self.inner, "reset"):
             self.inner.reset(n_envs)
-        self.shields = [SafetyShield(self.actions, self.params) for _ in range(n_envs)]
-        self._last_xy = np.full((n_envs, 2), np.nan)
-        self._calls = 0
+        self.vec = VecShield(self.actions, self.params, n_envs, self.period_s, self.reset_jump_m)
 
     def reset_tracks(self) -> None:
         """Forget every robot's obstacle tracks (a new goal / episode)."""
-        for sh in self.shields:
-            sh.reset()
+        self.vec.reset_tracks()
 
     def act(self, obs: Mapping[str, Any]) -> Action:
-        q = np.asarray(self.inner.q_values(obs["scan"], obs["state"], obs.get("image")))
+        q = np.asarray(self.inner.q_values(obs["scan"], obs["state"], obs.get("image")), dtype=np.float64)
         self.last_q = q[0] if len(q) == 1 else None
-        ranges = np.asarray(obs["ranges"])
-        pose = np.asarray(obs["pose"], dtype=np.float64).reshape(-1, 3)
-        vel = np.asarray(obs["velocity"], dtype=np.float64).reshape(-1, 2)
-        n = len(q)
-        if n != len(self.shields):
-            self.reset(n)
-        t = float(obs[OBS_TIME]) if OBS_TIME in obs else self._calls * self.period_s
-        self._calls += 1
-        a_min, inc = float(obs["angle_min"]), float(obs["angle_increment"])
-        jump = np.hypot(*(pose[:, :2] - self._last_xy).T) > self.reset_jump_m
-        self._last_xy = pose[:, :2].copy()
-        v, w = np.empty(n), np.empty(n)
-        idx = np.empty(n, dtype=np.int64)
-        for i in range(n):
-            if jump[i]:
-                self.shields[i].reset()
-            d = self.shields[i].select(q[i], ranges[i], a_min, inc, float(vel[i, 0]), float(vel[i, 1]),
-                                       (float(pose[i, 0]), float(pose[i, 1]), float(pose[i, 2])), t)
-            v[i], w[i], idx[i] = d.v, d.omega, d.action
-            self.overrides += d.overridden
-            self.fallbacks += d.fallback
-        self.decisions += n
-        return Action(v, w, idx)
+        if len(q) != len(self.vec.shields):
+            self.vec.reset(len(q))
+        ok = self.vec.admissible(obs)
+        fallback = ~ok.any(axis=1)
+        idx = self.vec.choose(q, self.vec.candidates(ok))
+        chosen = self.actions[np.maximum(idx, 0)]
+        v = np.where(idx >= 0, chosen[:, 0], 0.0)
+        w = np.where(idx >= 0, chosen[:, 1], 0.0)
+        self.overrides += int(np.count_nonzero(idx != q.argmax(axis=1)))
+        self.fallbacks += int(np.count_nonzero(fallback))
+        self.decisions += len(q)
+        return Action(v, w, idx.astype(np.int64))
 
     def stats(self) -> dict[str, int]:
         """Counters for status: cycles, overrides (action changed), fallbacks (nothing admissible)."""
@@ -521,4 +578,5 @@ def params_from_config(cfg: Any) -> ShieldParams:
     return ShieldParams(**{f.name: getattr(cfg, f.name) for f in fields(ShieldParams)})
 
 
-__all__ = ["OBS_TIME", "SafetyShield", "ShieldDecision", "ShieldParams", "ShieldedPolicy", "params_from_config"]
+__all__ = ["OBS_TIME", "SafetyShield", "ShieldDecision", "ShieldParams", "ShieldedPolicy", "VecShield",
+           "params_from_config"]

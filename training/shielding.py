@@ -1,0 +1,78 @@
+"""Shielded training (issue 12): the runtime's safety shield while collecting, and optionally in the targets.
+
+``HDLRMConfig.shield_training``:
+
+* ``"off"``: plain epsilon-greedy DQN.
+* ``"act"``: every action the agent takes goes through :class:`hdlrm.runtime.control.shield.VecShield`, the
+  code the runtime and ``hdlrm-eval --shield on`` run, with the same parameters (the ``[shield]`` defaults
+  with the simulated robot's radius and acceleration limits), one shield per env: greedy = the best-Q
+  action among the shield's candidates (the admissible actions, or its fallback's when none is admissible),
+  exploration = a uniformly random candidate. Periodic validation acts the same way, because the policy is
+  meant to run behind the shield and its Q-values of actions the shield never let it take are untrained.
+* ``"act_and_target"``: also the Bellman target's argmax over s' is taken among the shield's candidates at
+  s' (what the shield would let the greedy policy do there). The candidates are stored with every
+  transition in the replay buffer as the observation key :data:`MASK_KEY`. For an episode that ended by
+  the time limit, s' is its last observation, which the shield never saw: its mask is all actions.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from hdlrm.runtime.contract.errors import ConfigError
+from hdlrm.runtime.control.shield import VecShield
+
+#: Observation key of the (A,) bool candidate mask in the replay buffer ("act_and_target").
+MASK_KEY = "shield_mask"
+
+
+class TrainingShield:
+    """The shields of a vector environment's robots, run once per env step on its raw observation."""
+
+    def __init__(self, env: Any, actions: Any, period_s: float):
+        raw, robot = getattr(env, "raw_observation", None), getattr(env, "robot", None)
+        if not callable(raw) or robot is None:
+            raise ConfigError("shield_training needs an environment with raw_observation() and robot (the fast "
+                              "simulator)")
+        from hdlrm.sim_bridge.evaluation.cli import shield_params  # the parameters hdlrm-eval --shield on uses
+
+        self.env = env
+        self.vec = VecShield(actions, shield_params(robot), int(env.n_envs), period_s)
+        self.decisions = 0
+        self.overrides = 0  # greedy decisions whose action differs from the unshielded argmax
+        self.fallbacks = 0  # no admissible action
+
+    def candidates(self, ended: np.ndarray | None = None) -> np.ndarray:
+        """(N, A) the shield's candidates for the env's current observation (call once after reset / step;
+        ``ended`` rows started a new episode and start with no obstacle tracks)."""
+        if ended is not None and ended.any():
+            self.vec.reset_tracks(ended)
+        ok = self.vec.admissible(self.env.raw_observation())
+        self.fallbacks += int(np.count_nonzero(~ok.any(axis=1)))
+        cand = self.vec.candidates(ok)
+        cand[~cand.any(axis=1)] = True  # brake_turn with no in-place entry: the table has no brake; any action
+        return cand
+
+    def act(self, q: np.ndarray, cand: np.ndarray, epsilon: float, rng: np.random.Generator) -> np.ndarray:
+        """Epsilon-greedy among the candidates: (N,) int64 action indices."""
+        n, n_a = q.shape
+        greedy = VecShield.choose(q, cand)
+        explore = rng.random(n) < epsilon
+        random_cand = np.where(cand, rng.random((n, n_a)), -1.0).argmax(axis=1)
+        actions = np.where(explore, random_cand, greedy).astype(np.int64)
+        self.decisions += n
+        self.overrides += int(np.count_nonzero(~explore & (greedy != q.argmax(axis=1))))
+        return actions
+
+    def rates(self) -> dict[str, float]:
+        """Fractions of decisions since the last call: overridden (a greedy decision the shield changed) and
+        fallbacks (nothing admissible); resets the counts."""
+        d = max(self.decisions, 1)
+        out = {"shield_overrides": self.overrides / d, "shield_fallbacks": self.fallbacks / d}
+        self.decisions = self.overrides = self.fallbacks = 0
+        return out
+
+
+__all__ = ["MASK_KEY", "TrainingShield"]

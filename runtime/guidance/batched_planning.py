@@ -171,13 +171,19 @@ def pooled_costmaps(occupied: np.ndarray, factor: int, robot_radius_cells: float
         occ = occupied.copy()
     r = max(robot_radius_cells, 0.0)
     infl = max(inflation_cells, r + 1.0)
+    # distance to the nearest obstacle within the disc (capped at infl): the minimum over the disc's offsets
+    # of the obstacle grid shifted by it (0 on obstacles, inf elsewhere and in the padding) + its length;
+    # whole-row slices, so every offset is two contiguous vector operations
+    reach = int(math.floor(infl))
+    zero = np.full((nb, hc + 2 * reach, wc + 2 * reach), np.inf, np.float32)
+    zero[:, reach: reach + hc, reach: reach + wc][occ] = 0.0
     dist = np.full((nb, hc, wc), np.float32(infl), np.float32)
-    for di, dj, d in sorted(disc_offsets(infl), key=lambda o: -o[2]):  # far to near: the nearest wins
-        if d >= infl or abs(di) >= hc or abs(dj) >= wc:
+    tmp = np.empty_like(dist)
+    for di, dj, d in disc_offsets(infl):
+        if d >= infl:
             continue
-        src = occ[:, max(0, -di): hc - max(0, di), max(0, -dj): wc - max(0, dj)]
-        dst = dist[:, max(0, di): hc - max(0, -di), max(0, dj): wc - max(0, -dj)]
-        np.copyto(dst, np.float32(d), where=src)
+        np.add(zero[:, reach - di: reach - di + hc, reach - dj: reach - dj + wc], np.float32(d), out=tmp)
+        np.minimum(dist, tmp, out=dist)
     blocked = dist <= r
     frac = np.clip((infl - dist) / max(infl - r, 1e-6), 0.0, 1.0)
     cost = (1.0 + cost_scale * frac).astype(np.float32)

@@ -8,10 +8,11 @@ scan -> CAN latency with and without the guidance thread running beside it.
    + 3 m; a new map message, or the online map's replan with a new goal), a new goal on a static map (that
    field only, the costmap cached), the periodic replan on the unchanged static map after the robot drove
    1 m (the field reused: goal re-check, wave extended if needed, full path re-extracted), the wave grown
-   after the robot is pushed 3 m off, the replan after new obstacles appear 2-5 m from the robot (costmap
-   rebuilt, the wave repaired: its goal side kept), the field over the whole map (the simulator, once per
-   episode), and the per-tick sub-goal (a short descent + line-of-sight check). Each with wall and thread
-   CPU time (the difference is preemption on a shared machine).
+   after the robot is pushed 3 m off, the replan after new obstacles appear 2-5 m from the robot (the
+   online map's path: costmap recomputed in the changed window, the wave repaired: its goal side kept),
+   the field over the whole map (the simulator, once per episode), and the per-tick sub-goal (a short
+   descent + line-of-sight check). Each with wall and thread CPU time (the difference is preemption on a
+   shared machine).
 2. ``map_update``: ``OnlineMap.update`` of a 720-beam scan of that map from random free poses (40 x 40 m at 0.1 m).
 3. ``loop``: the real ControlLoop with ``--model`` (default deploy/policy.onnx) paced at 30 Hz for
    ``--loop-s`` seconds, once alone and once with a guidance thread (static map on ``map`` plus the online
@@ -43,7 +44,7 @@ from helpers.odrive_node import FakeODrives  # noqa: E402
 from hdlrm.runtime.config import RuntimeConfig  # noqa: E402
 from hdlrm.runtime.control.loop import ControlLoop  # noqa: E402
 from hdlrm.runtime.drivers.odrive.diff_drive import DiffDriveMotors  # noqa: E402
-from hdlrm.runtime.guidance.costmap import GridGeometry, planning_costmap  # noqa: E402
+from hdlrm.runtime.guidance.costmap import CostmapBuilder, GridGeometry, planning_costmap  # noqa: E402
 from hdlrm.runtime.guidance.guidance import Guidance, occupancy_message  # noqa: E402
 from hdlrm.runtime.guidance.online_map import OnlineMap, OnlineMapConfig  # noqa: E402
 from hdlrm.runtime.guidance.planner import FieldPlanner, NoPath  # noqa: E402
@@ -153,13 +154,15 @@ def bench_replan(rng: np.random.Generator, occ: np.ndarray, n: int) -> dict:
             fp.extend_to(x2, y2)
         # new obstacles seen near the robot (a 0.6 m box 2-5 m away: what the online map's scans add), the
         # same goal: the costmap rebuilt and the wave repaired (its goal side kept) instead of started over
-        online = FieldPlanner(cm, g, start_xy=s)
-        occ2 = occ.copy()
+        builder = CostmapBuilder(0.22, 0.6, 0.2)
+        mask = occ >= 65
+        online = FieldPlanner(builder.build(mask, GEO), g, start_xy=s)
+        mask2 = mask.copy()
         r, a = float(rng.uniform(2.0, 5.0)), float(rng.uniform(-math.pi, math.pi))
         bi, bj = GEO.cell_of(s[0] + r * math.cos(a), s[1] + r * math.sin(a))
-        occ2[max(0, bi - 3): bi + 3, max(0, bj - 3): bj + 3] = 100
-        with repair:
-            ok = online.repair(planning_costmap(occ2, GEO, 0.22, 0.6, 0.2), *s)
+        mask2[max(0, bi - 3): bi + 3, max(0, bj - 3): bj + 3] = True
+        with repair:  # what the runtime's online replan does: costmap rebuilt in the changed window, repair
+            ok = online.repair(builder.build(mask2, GEO), *s)
         if not ok:
             repair.wall.pop(), repair.cpu.pop()
     return {"grid": f"{GEO.width} x {GEO.height} at {RES} m (40 x 40 m), planning at 0.2 m (max-pooled)",

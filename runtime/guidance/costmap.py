@@ -280,3 +280,77 @@ def planning_costmap_from_occupied(occupied: np.ndarray, geometry: GridGeometry,
     o[:h, :w] = occ
     return Costmap(GridGeometry(g.origin_x, g.origin_y, g.resolution * factor, wc, hc), blocked, cost,
                    _pool(o, factor, np.logical_or))
+
+
+class CostmapBuilder:
+    """Planning costmaps for a sequence of obstacle masks on one grid (the online map, rebuilt on every
+    replan): only the window the changed cells can reach (their bounding box grown by the inflation
+    radius, in whole coarse cells) gets its squared obstacle distance recomputed, re-pooled and
+    re-inflated; the result is identical to :func:`planning_costmap_from_occupied` of the whole mask.
+    An unchanged mask returns the previous :class:`Costmap` object itself (a planner can tell by identity
+    that nothing it reads has changed). A new grid (shape or origin) starts over."""
+
+    def __init__(self, robot_radius_m: float, inflation_m: float, plan_resolution_m: float = 0.0,
+                 cost_scale: float = 3.0):
+        self.robot_radius_m = robot_radius_m
+        self.inflation_m = inflation_m
+        self.plan_resolution_m = plan_resolution_m
+        self.cost_scale = cost_scale
+        self._geo: GridGeometry | None = None
+        self._mask = np.zeros((0, 0), bool)
+        self._d2 = np.zeros((0, 0), np.uint16)  # fine squared distance, padded to whole coarse cells
+        self._cm: Costmap | None = None
+        self.full_builds = 0
+        self.window_builds = 0
+
+    def build(self, occupied: np.ndarray, geometry: GridGeometry) -> Costmap:
+        occ = np.array(occupied, bool)  # a copy: the next call compares against it
+        if occ.shape != geometry.shape:
+            raise ValueError(f"obstacle mask shape {occ.shape} does not match the grid {geometry.shape}")
+        g = geometry
+        k = pooling_factor(g.resolution, self.plan_resolution_m)
+        r_cells, infl_cells = _inflation_cells(g.resolution, self.robot_radius_m, self.inflation_m)
+        r, sentinel, table = _distance_table(infl_cells)
+        h, w = g.height, g.width
+        hc, wc = -(-h // k), -(-w // k)
+        prev = self._cm
+        if prev is None or self._geo != g:
+            self._d2 = np.full((hc * k, wc * k), sentinel, np.uint16 if sentinel < np.iinfo(np.uint16).max
+                               else np.int64)
+            i0, i1, j0, j1 = 0, hc * k, 0, wc * k
+            self.full_builds += 1
+        else:
+            diff = occ != self._mask
+            rows = np.flatnonzero(diff.any(axis=1))
+            if rows.size == 0:
+                return prev
+            cols = np.flatnonzero(diff.any(axis=0))
+            # cells whose distance can change, widened to whole coarse cells
+            i0, j0 = max(0, int(rows[0]) - r) // k * k, max(0, int(cols[0]) - r) // k * k
+            i1 = min(hc * k, -(-(int(rows[-1]) + r + 1) // k) * k)
+            j1 = min(wc * k, -(-(int(cols[-1]) + r + 1) // k) * k)
+            self.window_builds += 1
+        self._geo, self._mask = g, occ
+        d2 = self._d2
+        fi1, fj1 = min(i1, h), min(j1, w)  # the window's part on the map (the rest is padding)
+        if i0 < fi1 and j0 < fj1:
+            # the obstacles that reach the window lie within r of it
+            ci0, ci1, cj0, cj1 = max(0, i0 - r), min(h, fi1 + r), max(0, j0 - r), min(w, fj1 + r)
+            sub = squared_obstacle_distance(occ[ci0:ci1, cj0:cj1], infl_cells)
+            d2[i0:fi1, j0:fj1] = sub[i0 - ci0: fi1 - ci0, j0 - cj0: fj1 - cj0]
+        a0, a1, b0, b1 = i0 // k, i1 // k, j0 // k, j1 // k
+        blk, cst = _inflate(table[_pool(d2[i0:i1, j0:j1], k, np.minimum)], r_cells, infl_cells, self.cost_scale)
+        o = np.zeros((i1 - i0, j1 - j0), bool)
+        o[: fi1 - i0, : fj1 - j0] = occ[i0:fi1, j0:fj1]
+        ob = _pool(o, k, np.logical_or)
+        if prev is None or (a0, a1, b0, b1) == (0, hc, 0, wc):  # the whole grid (first or a new grid)
+            blocked, cost, coarse_occ = blk, cst, ob
+        else:
+            assert prev.occupied is not None
+            blocked, cost, coarse_occ = prev.blocked.copy(), prev.cost.copy(), prev.occupied.copy()
+            blocked[a0:a1, b0:b1] = blk
+            cost[a0:a1, b0:b1] = cst
+            coarse_occ[a0:a1, b0:b1] = ob
+        cm = Costmap(GridGeometry(g.origin_x, g.origin_y, g.resolution * k, wc, hc), blocked, cost, coarse_occ)
+        self._cm = cm
+        return cm

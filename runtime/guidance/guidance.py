@@ -29,12 +29,7 @@ from typing import Any
 import numpy as np
 
 from hdlrm.runtime.config import GuidanceConfig
-from hdlrm.runtime.guidance.costmap import (
-    Costmap,
-    GridGeometry,
-    planning_costmap,
-    planning_costmap_from_occupied,
-)
+from hdlrm.runtime.guidance.costmap import Costmap, CostmapBuilder, GridGeometry, planning_costmap
 from hdlrm.runtime.guidance.frames import FrameError, FrameTree, Pose2D
 from hdlrm.runtime.guidance.online_map import OnlineMap, OnlineMapConfig
 from hdlrm.runtime.guidance.planner import FieldPlanner, NoPath, segment_free
@@ -99,8 +94,8 @@ class Guidance:
         self._planner_t = -math.inf
         self._planner_frame = "odom"
         self._costmap: tuple[int, Costmap] | None = None  # (map sequence number, its planning costmap)
-        #: the online map's last obstacle mask, its grid and the costmap built from it
-        self._online_costmap: tuple[np.ndarray, GridGeometry, Costmap] | None = None
+        #: the online map's costmaps: recomputed only where the obstacle mask changed since the last one
+        self._online_costmaps = CostmapBuilder(cfg.robot_radius_m, cfg.inflation_m, cfg.plan_resolution_m)
         # outputs
         self._latest: SubGoal | None = None
         self.source = "none"
@@ -334,19 +329,11 @@ class Guidance:
         if om is None or om.updates == 0:
             return None
         # the key changes only with the goal: the map changes every scan, replanning is periodic / on block
-        c = self.cfg
-
         def costmap() -> Costmap:
             # the obstacle mask straight from the log-odds (the cells occupancy() reports >= 65), skipping
-            # the int8 conversion the published map needs; unchanged obstacles = the same costmap (the
-            # planner reads nothing else: unknown and free cells are both traversable)
-            mask, geo = om.occupied(), om.geometry
-            last = self._online_costmap
-            if last is not None and last[1] == geo and np.array_equal(last[0], mask):
-                return last[2]
-            cm = planning_costmap_from_occupied(mask, geo, c.robot_radius_m, c.inflation_m, c.plan_resolution_m)
-            self._online_costmap = (mask, geo, cm)
-            return cm
+            # the int8 conversion the published map needs; unchanged obstacles = the same costmap object
+            # (the planner reads nothing else: unknown and free cells are both traversable)
+            return self._online_costmaps.build(om.occupied(), om.geometry)
 
         return self._from_grid("online", ("online", goal.seq, om.origin.tobytes()), self.frames.odom_frame,
                                costmap, goal, odom, now)

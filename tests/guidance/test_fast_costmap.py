@@ -75,3 +75,31 @@ def test_costmap_from_a_mask_rejects_a_wrong_shape_and_handles_an_empty_map() ->
     cm = planning_costmap_from_occupied(np.zeros((10, 20), bool), geo, 0.22, 0.6, 0.2)
     assert cm.blocked.shape == (5, 10) and not cm.blocked.any() and (cm.cost == 1.0).all()
     assert math.isclose(cm.geometry.resolution, 0.2)
+
+
+@pytest.mark.parametrize("res, plan_res", [(0.1, 0.2), (0.1, 0.3), (0.1, 0.0)])
+def test_costmap_builder_windows_equal_whole_rebuilds(res: float, plan_res: float) -> None:
+    from hdlrm.runtime.guidance.costmap import CostmapBuilder
+
+    rng = np.random.default_rng(3)
+    geo = GridGeometry(0.0, 0.0, res, 83, 61)
+    builder = CostmapBuilder(0.22, 0.6, plan_res)
+    mask = rng.random(geo.shape) < 0.03
+    first = builder.build(mask, geo)
+    assert builder.build(mask.copy(), geo) is first  # unchanged: the same object
+    for step in range(12):
+        i, j = rng.integers(0, geo.height), rng.integers(0, geo.width)
+        win = mask[max(0, i - 4): i + 4, max(0, j - 4): j + 4]
+        win[:] = rng.random(win.shape) < (0.3 if step % 3 else 0.0)  # obstacles appear / are cleared
+        if step == 7:
+            mask[0, :] = True  # a change along a whole edge
+        got = builder.build(mask, geo)
+        ref = planning_costmap_from_occupied(mask, geo, 0.22, 0.6, plan_res)
+        assert got.geometry == ref.geometry
+        np.testing.assert_array_equal(got.blocked, ref.blocked)
+        np.testing.assert_array_equal(got.cost, ref.cost)
+        np.testing.assert_array_equal(got.occupied, ref.occupied)
+    assert builder.window_builds >= 10 and builder.full_builds == 1
+    moved = GridGeometry(1.0, 0.0, res, 83, 61)  # a re-centred online map: a whole rebuild
+    builder.build(mask, moved)
+    assert builder.full_builds == 2

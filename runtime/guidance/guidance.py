@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from hdlrm.runtime.config import GuidanceConfig
-from hdlrm.runtime.guidance.costmap import Costmap, CostmapBuilder, GridGeometry, planning_costmap
+from hdlrm.runtime.guidance.costmap import OCCUPIED_THRESHOLD, Costmap, CostmapBuilder, GridGeometry
 from hdlrm.runtime.guidance.frames import FrameError, FrameTree, Pose2D
 from hdlrm.runtime.guidance.online_map import OnlineMap, OnlineMapConfig
 from hdlrm.runtime.guidance.planner import FieldPlanner, NoPath, segment_free
@@ -96,6 +96,8 @@ class Guidance:
         self._costmap: tuple[int, Costmap] | None = None  # (map sequence number, its planning costmap)
         #: the online map's costmaps: recomputed only where the obstacle mask changed since the last one
         self._online_costmaps = CostmapBuilder(cfg.robot_radius_m, cfg.inflation_m, cfg.plan_resolution_m)
+        self._map_costmaps = CostmapBuilder(cfg.robot_radius_m, cfg.inflation_m, cfg.plan_resolution_m)
+        self._planner_goal_key: tuple[Any, ...] | None = None
         # outputs
         self._latest: SubGoal | None = None
         self.source = "none"
@@ -267,7 +269,12 @@ class Guidance:
         return out
 
     def _from_grid(self, src: str, key: tuple[Any, ...], frame_id: str, costmap: Callable[[], Costmap],
-                   goal: _Goal, odom: tuple[float, float, float], now: float) -> SubGoal:
+                   goal: _Goal, odom: tuple[float, float, float], now: float,
+                   goal_key: tuple[Any, ...] | None = None) -> SubGoal:
+        """``key`` changing forces a replan (a new goal, map message or grid); ``goal_key`` (default ``key``)
+        says whether the current field is for the same goal on the same grid, so a replan can reuse it
+        (unchanged costmap) or repair it (changed obstacles) instead of starting over."""
+        goal_key = key if goal_key is None else goal_key
         to_frame = self.frames.odom_to(frame_id, now)
         rx, ry = to_frame.apply(odom[0], odom[1])
         gx, gy = self._goal_in(goal, frame_id, now)
@@ -277,18 +284,19 @@ class Guidance:
                 pl, rx, ry):
             t0 = time.perf_counter()
             cm = costmap()
-            same_goal = pl is not None and self._planner_key == key and pl.retarget((gx, gy))
+            same_goal = pl is not None and self._planner_goal_key == goal_key and pl.retarget((gx, gy))
             if same_goal and pl is not None and pl.costmap is cm:
                 # the same costmap (a static map, or an online map whose obstacles did not change) and goal:
                 # the distance field cannot have changed, only the robot moved; the wave continues from
                 # where it stopped if the robot left the computed region
                 pl.extend_to(rx, ry)
-            elif not (same_goal and pl is not None and src == "online" and pl.repair(cm, rx, ry)):
-                # (an online map with new obstacles near the robot: the repair keeps the goal side of the
-                # wave, which those obstacles cannot change, and recomputes from there)
+            elif not (same_goal and pl is not None and pl.repair(cm, rx, ry)):
+                # (changed obstacles, same goal and grid -- the online map after new scans, an updated SLAM
+                # map: the repair keeps the part of the wave the changes cannot reach and recomputes the rest)
                 pl = FieldPlanner(cm, (gx, gy), start_xy=(rx, ry))
             self._timing(self.plan_ms, time.perf_counter() - t0)
             self._planner, self._planner_key, self._planner_t = pl, key, now
+            self._planner_goal_key = goal_key
             self.replans += 1
             self._set_path(self.frames.map_frame if self.frames.frame_kind(frame_id) == "map"
                            else self.frames.odom_frame, pl.path_from(rx, ry))
@@ -314,15 +322,16 @@ class Guidance:
         info = msg.info
         geo = GridGeometry(info.origin.position.x, info.origin.position.y, float(info.resolution), info.width,
                            info.height)
-        c = self.cfg
 
         def costmap() -> Costmap:
             if self._costmap is None or self._costmap[0] != seq:  # inflation and pooling once per map
-                self._costmap = (seq, planning_costmap(msg.grid(), geo, c.robot_radius_m, c.inflation_m,
-                                                       c.plan_resolution_m))
+                # (through a builder: a re-published or slightly updated map recomputes only what changed,
+                # and an identical one gives the same Costmap object; = planning_costmap(msg.grid(), ...))
+                self._costmap = (seq, self._map_costmaps.build(msg.grid() >= OCCUPIED_THRESHOLD, geo))
             return self._costmap[1]
 
-        return self._from_grid("map", ("map", seq, goal.seq), msg.header.frame_id, costmap, goal, odom, now)
+        return self._from_grid("map", ("map", seq, goal.seq), msg.header.frame_id, costmap, goal, odom, now,
+                               goal_key=("map", msg.header.frame_id, goal.seq))
 
     def _from_online(self, goal: _Goal, odom: tuple[float, float, float], now: float) -> SubGoal | None:
         om = self.online

@@ -393,3 +393,31 @@ def test_online_replans_reuse_the_field_while_the_obstacles_are_unchanged() -> N
     assert sg is not None and sg.source == "online"
     fresh = FieldPlanner(first.costmap, (4.0, 0.0), start_xy=(0.0, 0.0))
     np.testing.assert_allclose(first.path_from(0.0, 0.0), fresh.path_from(0.0, 0.0))
+
+
+def test_an_updated_map_for_the_same_goal_repairs_the_field() -> None:
+    g, ft = engine(lookahead_m=1.5, replan_period_s=0.5)
+    ft.on_tf(cdr(tf_msg("map", "odom", 0.0, 0.0, 0.0)), t=0.0, static=True)
+    g.on_map(cdr(grid_with_wall("map")), t=0.0)
+    g.set_goal("map", 5.5, 0.0)
+    g.set_pose(1.0, 0.0, 0.0)
+    g.step(now=0.0)
+    planner, costmap = g._planner, g._costmap
+    assert planner is not None and costmap is not None
+    g.on_map(cdr(grid_with_wall("map")), t=0.1)  # re-published, identical: the same costmap, no new field
+    g.step(now=0.2)
+    assert g._planner is planner and g._costmap is not None and g._costmap[1] is costmap[1]
+    assert planner.costmap is costmap[1]
+    updated = grid_with_wall("map")
+    occ = updated.grid().copy()
+    occ[35:45, 20:22] = 100  # a new obstacle between the robot and the wall (an updated SLAM map)
+    updated.data = occ.ravel()
+    g.on_map(cdr(updated), t=0.3)
+    sg = g.step(now=0.4)
+    assert g._planner is planner and planner.costmap is not costmap[1]  # repaired onto the new costmap
+    assert sg is not None and sg.source == "map"
+    fresh = FieldPlanner(planner.costmap, (5.5, 0.0), start_xy=(1.0, 0.0))
+    np.testing.assert_allclose(planner.path_from(1.0, 0.0), fresh.path_from(1.0, 0.0))
+    g.set_goal("map", -2.0, 3.0)  # another goal: a new field
+    g.step(now=0.5)
+    assert g._planner is not planner

@@ -9,7 +9,7 @@ import pytest
 
 from hdlrm.runtime.guidance.costmap import planning_costmap
 from hdlrm.runtime.guidance.planner import FieldPlanner, NoPath
-from hdlrm.sim_bridge.fast.guidance import GuidedVecEnv, SimGuidance, true_occupancy
+from hdlrm.sim_bridge.fast.guidance import GuidedVecEnv, SimGuidance, SimGuidanceConfig, true_occupancy
 from hdlrm.sim_bridge.fast.vec_env import VecNavSim
 from hdlrm.sim_bridge.worlds.scenario import make_scenario, static_clearance
 
@@ -37,14 +37,14 @@ def test_true_occupancy_equals_the_brute_force_rasterisation(env_type: str) -> N
         np.testing.assert_array_equal(occ, brute_force_occupancy(sc))
 
 
-def reference_map_subgoals(sim: VecNavSim, planners: dict[int, FieldPlanner | None]) -> np.ndarray:
+def reference_map_subgoals(sim: VecNavSim, planners: dict[int, FieldPlanner | None], res: float = 0.1) -> np.ndarray:
     """Map guidance as it was computed env by env: one FieldPlanner per episode, FieldPlanner.subgoal per step."""
     out = np.array(sim.goal, copy=True)
     for i in range(sim.n_envs):
         seed = int(sim.ep_seed[i])
         if seed not in planners:
             sc = sim.scenario(i)
-            occ, geo = true_occupancy(sc, 0.1)
+            occ, geo = true_occupancy(sc, res)
             try:
                 planners[seed] = FieldPlanner(planning_costmap(occ, geo, 0.22, 0.6, 0.2),
                                               (float(sc.goal[0]), float(sc.goal[1])))
@@ -59,17 +59,18 @@ def reference_map_subgoals(sim: VecNavSim, planners: dict[int, FieldPlanner | No
     return out
 
 
-def test_map_subgoals_are_bit_identical_to_the_per_env_planner() -> None:
+@pytest.mark.parametrize("res", [0.1, 0.2])  # evaluation's maps, training's (training/envs.py)
+def test_map_subgoals_are_bit_identical_to_the_per_env_planner(res: float) -> None:
     """The lead trains and evaluates with map guidance: batching must not move a single sub-goal."""
     sim = VecNavSim(6, ["structured", "semi", "maze"], 0, ACTIONS, split="eval")
     obs = sim.reset()
-    g = SimGuidance("map", 6)
+    g = SimGuidance("map", 6, SimGuidanceConfig(resolution_m=res))
     planners: dict[int, FieldPlanner | None] = {}
     rng = np.random.default_rng(2)
     seeds = set()
     for _ in range(120):
         out = g.apply(sim, {**sim.raw_observation(), **obs})
-        np.testing.assert_array_equal(out["goal"], reference_map_subgoals(sim, planners))
+        np.testing.assert_array_equal(out["goal"], reference_map_subgoals(sim, planners, res))
         seeds.update(int(s) for s in sim.ep_seed)
         obs, *_ = sim.step(rng.integers(0, len(ACTIONS), 6))
     assert len(seeds) > 6  # episodes ended and new ones were planned
@@ -129,8 +130,9 @@ def test_subgoals_replace_the_goal_in_the_state(mode: str) -> None:
     assert out["scan"] is obs["scan"]
 
 
-def test_guided_env_keeps_layout_and_rewrites_final_obs() -> None:
-    env = GuidedVecEnv(VecNavSim(4, ["structured", "semi"], 0, ACTIONS), "mixed")
+@pytest.mark.parametrize("res", [0.1, 0.2])
+def test_guided_env_keeps_layout_and_rewrites_final_obs(res: float) -> None:
+    env = GuidedVecEnv(VecNavSim(4, ["structured", "semi"], 0, ACTIONS), "mixed", SimGuidanceConfig(resolution_m=res))
     assert env.guidance.modes == ["map", "online", "map", "online"]
     obs = env.reset(seed=0)
     assert set(obs) == {"scan", "state"} and obs["state"].shape == (4, 5)
@@ -147,7 +149,8 @@ def test_guided_env_keeps_layout_and_rewrites_final_obs() -> None:
         if done.any():
             ended += int(done.sum())
             assert info["final_obs"]["state"].shape == (4, 5)
-            assert (info["final_obs"]["state"][done, 0] <= bound[done]).all()
+            # the final state is toward the sub-goal the policy followed, computed one step before that pose
+            assert (info["final_obs"]["state"][done, 0] <= 0.16 + 1e-6).all()
     assert ended > 0
 
 

@@ -23,6 +23,7 @@ from hdlrm.runtime.guidance.subgoal import lookahead
 
 _OFFS = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
 _LEN = np.array([math.hypot(a, b) for a, b in _OFFS])
+_LEN_COL = _LEN[:, None]
 
 
 class NoPath(HdlrmError, ValueError):
@@ -90,7 +91,7 @@ class Wavefront:
         self.goal_cell = (gi, gj)
         self.delta = delta
         self._half, self._stride = _padded(cm)
-        self._offs = np.array([a * self._stride + b for a, b in _OFFS], np.intp)
+        self._offs = np.array([a * self._stride + b for a, b in _OFFS], np.intp)[:, None]
         n = self._half.size
         self._dist = np.full(n, np.inf)
         self._stamp = np.zeros(n, np.intp)  # scratch for the O(n) de-duplication of the pending set
@@ -133,13 +134,14 @@ class Wavefront:
             sel = dp <= lo + delta
             front, df = pending.compress(sel), dp.compress(sel)
             rest = pending.compress(~sel)
-            nb = front[:, None] + offs
+            # (8, front) direction-major, so each broadcast runs along contiguous rows
+            nb = offs + front
             # edge = length x (half cost here + half cost there), then + the distance: the same float
             # operations as before in place, so the distances are bit-identical
             cand = half.take(nb)
-            cand += half.take(front)[:, None]
-            cand *= _LEN
-            cand += df[:, None]
+            cand += half.take(front)
+            cand *= _LEN_COL
+            cand += df
             better = (cand < dist.take(nb)).ravel()
             nb, cand = nb.ravel().compress(better), cand.ravel().compress(better)
             np.minimum.at(dist, nb, cand)  # duplicates resolved by the ufunc: each cell keeps its best

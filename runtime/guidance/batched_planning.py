@@ -82,23 +82,34 @@ def distance_fields(blocked: np.ndarray, cost: np.ndarray, goal_cells: np.ndarra
     stop_at = np.where(stop >= 0, stop, base)
     pending = start
     lo = np.empty(nb)
+    guided = toward_stop and stop_cells is not None
+    nlive = nb
     for _ in range(max_iterations):
         if pending.size == 0:
             break
-        grid = pending // cells
         dp = dist[pending]
-        key = dp + hflat[pending] if toward_stop and stop_cells is not None else dp
-        lo.fill(np.inf)
-        np.minimum.at(lo, grid, key)
-        ended = live & (dist[stop_at] + stop_margin <= lo)
-        if ended.any():  # these grids stop as the single-grid wave would, before this bucket
-            settled_below[ended] = lo[ended]
-            live &= ~ended
-            keep = live[grid]
-            pending, dp, key, grid = pending[keep], dp[keep], key[keep], grid[keep]
-            if pending.size == 0:
+        key = dp + hflat[pending] if guided else dp
+        if nlive == 1:  # one wave left (the longest): no per-grid bookkeeping
+            g1 = int(np.flatnonzero(live)[0])
+            low = float(key.min())
+            if dist[stop_at[g1]] + stop_margin <= low:
+                settled_below[g1] = low
                 break
-        sel = key <= lo[grid] + delta
+            sel = key <= low + delta
+        else:
+            grid = pending // cells
+            lo.fill(np.inf)
+            np.minimum.at(lo, grid, key)
+            ended = live & (dist[stop_at] + stop_margin <= lo)
+            if ended.any():  # these grids stop as the single-grid wave would, before this bucket
+                settled_below[ended] = lo[ended]
+                live &= ~ended
+                nlive = int(live.sum())
+                keep = live[grid]
+                pending, dp, key, grid = pending[keep], dp[keep], key[keep], grid[keep]
+                if pending.size == 0:
+                    break
+            sel = key <= lo[grid] + delta
         front, df = pending[sel], dp[sel]
         rest = pending[~sel]
         nbr = front[:, None] + offs[None, :]

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hdlrm.runtime.guidance.costmap import disc_offsets
+from hdlrm.runtime.guidance.costmap import Costmap, GridGeometry
 from hdlrm.runtime.guidance.planner import DELTA
 
 _OFFS = np.array([(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)], np.int64)
@@ -170,9 +170,15 @@ def pooled_costmaps(occupied: np.ndarray, factor: int, robot_radius_cells: float
     nb, h, w = occupied.shape
     f = max(1, int(factor))
     hc, wc = -(-h // f), -(-w // f)
-    if f > 1:
-        pad = np.zeros((nb, hc * f, wc * f), bool)
-        pad[:, :h, :w] = occupied
+    if f == 2 and h % 2 == 0 and w % 2 == 0 and occupied.dtype == np.bool_ and occupied.flags.c_contiguous:
+        # pairs of neighbouring cells of a row read as one uint16 (non-zero = either), then pairs of rows
+        pairs = occupied.view(np.uint16)  # (nb, h, w / 2)
+        occ = (pairs[:, 0::2] | pairs[:, 1::2]) != 0
+    elif f > 1:
+        pad = occupied
+        if h % f or w % f:
+            pad = np.zeros((nb, hc * f, wc * f), bool)
+            pad[:, :h, :w] = occupied
         occ = pad[:, 0::f, 0::f].copy()
         for di in range(f):
             for dj in range(f):
@@ -180,24 +186,14 @@ def pooled_costmaps(occupied: np.ndarray, factor: int, robot_radius_cells: float
                     occ |= pad[:, di::f, dj::f]
     else:
         occ = occupied.copy()
-    r = max(robot_radius_cells, 0.0)
-    infl = max(inflation_cells, r + 1.0)
-    # distance to the nearest obstacle within the disc (capped at infl): the minimum over the disc's offsets
-    # of the obstacle grid shifted by it (0 on obstacles, inf elsewhere and in the padding) + its length;
-    # whole-row slices, so every offset is two contiguous vector operations
-    reach = int(math.floor(infl))
-    zero = np.full((nb, hc + 2 * reach, wc + 2 * reach), np.inf, np.float32)
-    zero[:, reach: reach + hc, reach: reach + wc][occ] = 0.0
-    dist = np.full((nb, hc, wc), np.float32(infl), np.float32)
-    tmp = np.empty_like(dist)
-    for di, dj, d in disc_offsets(infl):
-        if d >= infl:
-            continue
-        np.add(zero[:, reach - di: reach - di + hc, reach - dj: reach - dj + wc], np.float32(d), out=tmp)
-        np.minimum(dist, tmp, out=dist)
-    blocked = dist <= r
-    frac = np.clip((infl - dist) / max(infl - r, 1e-6), 0.0, 1.0)
-    cost = (1.0 + cost_scale * frac).astype(np.float32)
+    # inflation on each coarse grid by the runtime's own Costmap.from_occupied (cells of size 1, so its radii
+    # are these cell counts): the same blocked cells and costs as the single-robot planner's inflation
+    unit = GridGeometry(0.0, 0.0, 1.0, wc, hc)
+    blocked = np.empty((nb, hc, wc), bool)
+    cost = np.empty((nb, hc, wc), np.float32)
+    for b in range(nb):
+        cm = Costmap.from_occupied(occ[b], unit, robot_radius_cells, inflation_cells, cost_scale)
+        blocked[b], cost[b] = cm.blocked, cm.cost
     return blocked, cost, occ
 
 

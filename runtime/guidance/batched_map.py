@@ -58,19 +58,17 @@ class BatchedOnlineMap:
         self.origin = np.zeros((n, 2))
         self.updates = np.zeros(n, np.int64)
         self.recentred = np.zeros(n, np.int64)  # bumped on every shift of the grid (plans on it are stale)
-        self._stamp = np.zeros(n * self.size * self.size, np.int32)  # scratch: de-duplication of hit cells
+        self._stamp = np.zeros(n * self.size * self.size, np.int64)  # scratch: de-duplication of hit cells
         rc = int(math.floor(c.free_range_m / c.resolution_m))
         di, dj = np.mgrid[-rc: rc + 1, -rc: rc + 1]
         dist = np.hypot(di, dj) * c.resolution_m
         keep = (dist < c.free_range_m) & ((di != 0) | (dj != 0))
-        self._di, self._dj = di[keep].astype(np.int32), dj[keep].astype(np.int32)
-        self._offset = (self._di * self.size + self._dj).astype(np.int32)  # flat offset within a grid
+        self._di, self._dj = di[keep].astype(np.int64), dj[keep].astype(np.int64)
+        self._offset = self._di * self.size + self._dj  # flat offset within a grid
         self._dist = dist[keep].astype(np.float32)
         self._bearing = np.arctan2(self._di, self._dj)  # world bearing of each stencil cell, radians
         self._reach = rc
         self._stencils: dict[float, _Stencil] = {}
-        if n * self.size * self.size >= 2**31:
-            raise ValueError(f"{n} maps of {self.size} x {self.size} cells exceed int32 indexing")
 
     def _sorted_stencil(self, angle_increment: float) -> _Stencil:
         st = self._stencils.get(angle_increment)
@@ -156,8 +154,8 @@ class BatchedOnlineMap:
         hj = np.floor((x[:, None] + (cy * ca - sy * sa) * rh - ox[:, None]) / res).astype(np.int64)
         hi = np.floor((y[:, None] + (sy * ca + cy * sa) * rh - oy[:, None]) / res).astype(np.int64)
         ok = hit & (hi >= 0) & (hi < n) & (hj >= 0) & (hj < n)
-        hidx = (idx[:, None] * cells + hi * n + hj)[ok].astype(np.int32)
-        order = np.arange(hidx.size, dtype=np.int32)
+        hidx = (idx[:, None] * cells + hi * n + hj)[ok]
+        order = np.arange(hidx.size)
         self._stamp[hidx] = order
         hidx = hidx[self._stamp[hidx] == order]
         flat = self.logodds.reshape(-1)

@@ -13,6 +13,7 @@ from hdlrm.runtime.config import RuntimeConfig
 from hdlrm.runtime.contract.errors import ConfigError, describe, strip_source_paths
 from hdlrm.runtime.control.estop import EstopBool
 from hdlrm.runtime.control.loop import ControlLoop
+from hdlrm.runtime.control.safety import StopReason
 from hdlrm.runtime.control.status import StatusKey
 from hdlrm.runtime.drivers.base import MotorDriver
 from hdlrm.runtime.policies.base import Policy
@@ -202,7 +203,7 @@ class ZenohRuntime:
             except Exception as e:  # noqa: BLE001 - never let one bad cycle kill the loop; stop and report
                 log.exception("control cycle failed")
                 loop.reject("scan", f"cycle error: {describe(e)}")
-                loop.motors.command(0.0, 0.0)
+                loop.stop_now(StopReason.CYCLE_ERROR)  # zero, with the reason in status; smoother from rest
 
     def _watchdog_thread(self) -> None:
         period = min(0.02, self.cfg.control.watchdog_feed_period_s / 2)

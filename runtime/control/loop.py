@@ -551,6 +551,11 @@ class ControlLoop:
                 self.publish_wheel_odom(wo)
                 self.wheel_odom_published += 1
 
+    def stop_now(self, reason: str, t: float | None = None) -> None:
+        """Command zero at once from outside a cycle (the node's scan thread after an unexpected error), with
+        ``reason`` in status; the velocity smoother restarts from rest like after any stop."""
+        self._stop_now(reason, self._t(t))
+
     def _stop_now(self, reason: str, now: float, *more: str) -> None:
         """Immediate zero outside a scan cycle (estop, dead sensor, stall); ``more``: further reasons."""
         if self.estop_active and self.estop_by_odrive:

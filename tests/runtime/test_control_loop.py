@@ -205,6 +205,7 @@ def test_scan_thread_survives_failing_cycles_and_stops_the_robot(tmp_path, caplo
         assert rt.loop.last_rejection == "scan: cycle error: RuntimeError: image decode exploded with a second line"
         nodes.process()
         assert nodes.axes[0].input_vel == 0.0 and nodes.axes[1].input_vel == 0.0
+        assert rt.loop.last.reasons == ["cycle_error"]  # a stop with its reason (and the smoother from rest)
         assert any("scan subscription failed" in r.getMessage() for r in caplog.records)
 
         # a good image intake and a good scan after a failing one still run; closing is not an error

@@ -162,8 +162,8 @@ class BatchedOnlineMap:
         before_hits = flat[hidx]  # the cells returns end in are not cleared by the same scan
         # free space: every stencil cell short of the return of the beam nearest to its bearing. The stencil
         # is sorted by bearing bin (one per beam of a full turn), then distance, so the free cells of a beam
-        # are a prefix of its bin: one searchsorted of all (robot, beam) free lengths gives them, and only
-        # free cells are expanded into indices (the robot's heading is rounded to whole beams)
+        # are a prefix of its bin, whose length a per-bin table of counts gives; only free cells are expanded
+        # into indices (the robot's heading is rounded to whole beams)
         st = self._sorted_stencil(angle_increment)
         turn = st.turn
         shift = np.round((yaw + angle_min) / angle_increment).astype(np.int64) % turn

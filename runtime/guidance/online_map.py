@@ -51,6 +51,8 @@ class OnlineMap:
         self.version = 0  # bumped on every update (the planner replans on a newer map)
         self._steps: np.ndarray = np.zeros(0)
         self._buf: np.ndarray = np.zeros((2, 0, 0))  # scratch for the free-ray sample coordinates
+        self._angles: tuple[tuple[int, float, float] | None, np.ndarray] = (None, np.zeros(0))
+        self._starts: np.ndarray = np.zeros(0, np.intp)
 
     @property
     def geometry(self) -> GridGeometry:
@@ -87,6 +89,12 @@ class OnlineMap:
         if abs(x - cx) > half / 2 or abs(y - cy) > half / 2:
             self._recentre((x, y))
 
+    def _group_starts(self, groups: int, k: int) -> np.ndarray:
+        """Flat index of the first beam of each group of ``k`` (cached: the scan layout does not change)."""
+        if self._starts.size != groups or (groups > 1 and self._starts[1] != k):
+            self._starts = np.arange(groups, dtype=np.intp) * k
+        return self._starts
+
     def update(self, x: float, y: float, yaw: float, ranges: np.ndarray, angle_min: float,
                angle_increment: float, range_min: float, range_max: float) -> None:
         """Integrate one scan taken at robot pose (x, y, yaw) in the odom frame. Ranges in metres;
@@ -96,15 +104,21 @@ class OnlineMap:
             raise ValueError("scan pose is not finite")
         self._follow(x, y)
         r = np.asarray(ranges, np.float64).ravel()
-        ang = angle_min + angle_increment * np.arange(r.size)
+        key = (r.size, angle_min, angle_increment)
+        if self._angles[0] != key:  # the beam angles of this scan layout (the same every scan)
+            self._angles = (key, angle_min + angle_increment * np.arange(r.size))
+        ang = self._angles[1]
         if r.size > c.max_beams:  # nearest return per group of beams: the obstacle stays, free rays thin out
             k = -(-r.size // c.max_beams)
             pad = (-r.size) % k
-            rr = np.concatenate([r, np.full(pad, np.inf)]).reshape(-1, k)
+            if pad:
+                r = np.concatenate([r, np.full(pad, np.inf)])
+                ang = np.concatenate([ang, np.full(pad, ang[-1])])
+            rr = r.reshape(-1, k)
             rr = np.where(np.isfinite(rr) & (rr >= range_min), rr, np.inf)
-            arg = rr.argmin(axis=1)
-            ang = np.concatenate([ang, np.full(pad, ang[-1])]).reshape(-1, k)[np.arange(len(rr)), arg]
-            r = rr[np.arange(len(rr)), arg]
+            pick = self._group_starts(rr.shape[0], k) + rr.argmin(axis=1)
+            ang = ang.take(pick)
+            r = rr.ravel().take(pick)
         hit = np.isfinite(r) & (r >= range_min) & (r <= range_max)
         free_len = np.where(hit, np.minimum(r - 0.5 * self.res, c.free_range_m),
                             np.where(np.isnan(r) | (r > 0), c.free_range_m, 0.0))

@@ -358,6 +358,7 @@ class Recorder:
             "latency_ms": res.latency_s * 1e3,
             "deadline_miss": bool(res.deadline_miss),
             "sent": bool(res.sent),
+            "smoothed": bool(getattr(res, "smoothed", False)),
             "inputs": {
                 "odom_t": None if odom is None else odom.t,
                 "odom": None if odom is None else [odom.x, odom.y, odom.yaw, odom.v, odom.omega],

@@ -44,6 +44,8 @@ DECISION_SCHEMA = {
         "latency_ms": {"type": ["number", "null"], "description": "scan arrival -> CAN send return (ms)"},
         "deadline_miss": {"type": "boolean"},
         "sent": {"type": "boolean", "description": "the wheel command reached the CAN bus"},
+        "smoothed": {"type": "boolean",
+                     "description": "the velocity smoother limited the command (acceleration; [smoother])"},
         "inputs": {
             "type": "object",
             "description": "which inputs the cycle used (replay feeds exactly these)",

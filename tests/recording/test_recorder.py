@@ -263,6 +263,8 @@ def test_zenoh_runtime_records_inputs_outputs_decisions_and_can(tmp_path):
     with pycan.CanutilsLogReader(cfg.can.log_file) as r:
         logged = sorted((f"{x.timestamp:f}", x.arbitration_id, bytes(x.data).hex()) for x in r)
     assert sorted((f"{f['timestamp']:f}", f["id"], f["data"]) for f in can_frames) == logged
+    decisions = [x.json() for x in rec.messages if x.topic == "/hdlrm/decision"]
+    assert any(d["smoothed"] for d in decisions)  # the default [smoother] ramped the start up
     report = replay([cfg.record.path])
     assert report["model"]["same"] and report["compared"] >= 20 and report["agreement"] == 1.0
 

@@ -169,6 +169,15 @@ def load_recording(paths: Sequence[str | Path]) -> Recording:
     return rec
 
 
+def estop_engages(payload: bytes) -> bool:
+    """What a recorded estop payload did to the robot: True = engaged (a ``true``, or a payload that does not
+    decode, which engages too), False = a ``false`` (a release, if exact and allowed)."""
+    try:
+        return bool(m.Bool.decode(payload).data)
+    except m.MessageDecodeError:
+        return True
+
+
 def replay_config(metadata: dict[str, str]) -> RuntimeConfig:
     """The recorded runtime config, minus what belongs to the robot (files, devices)."""
     try:
@@ -276,7 +285,7 @@ class Replayer:
                 loop.on_goal(found[1], found[0])
         estop = bool(inp.get("estop", False))
         if estop != loop.estop_active:
-            found = self._topic("estop").latest_matching(t, lambda b: m.Bool.decode(b).data == estop)
+            found = self._topic("estop").latest_matching(t, lambda b: estop_engages(b) == estop)
             if found is None:
                 self.missing["estop"] += 1
                 loop.on_estop(m.Bool(estop), t)

@@ -153,3 +153,13 @@ def test_runtime_engages_on_unreadable_estop_over_zenoh(tmp_path, key_style):
         sensor.close()
         operator.close()
         run.close()
+
+
+def test_replay_reads_an_undecodable_recorded_estop_as_an_engage():
+    """hdlrm-replay looks for the recorded estop sample that put the loop into its recorded estop state: an
+    undecodable one engaged, so it counts as an engage (it used to raise inside the search)."""
+    from hdlrm.runtime.recording.replay import estop_engages
+
+    assert estop_engages(ESTOP_TRUE) and not estop_engages(ESTOP_FALSE)
+    assert not estop_engages(ESTOP_FALSE + b"\x00\x00\x00")  # a sloppy false: decodes as false (not a release)
+    assert all(estop_engages(p) for p in UNDECODABLE)

@@ -174,6 +174,8 @@ class SafetyShield:
         self._last_reach2 = -1.0
         self._last_mviol: np.ndarray | None = None
         self._steps_clear: np.ndarray | None = np.full(n_a, n_t, dtype=np.int64)
+        self._v0w0 = (0.0, 0.0)  # the last cycle's measured (v, omega), and whether its rollouts are computed
+        self._rolled_out = False
         self.reset()
 
     def reset(self) -> None:
@@ -294,7 +296,9 @@ class SafetyShield:
             n_moving = len(mz)
             if n_moving:
                 near &= ~mask
-        self._rollouts(v0, w0)
+        # the rollouts are computed when something is near enough to need them (often nothing is)
+        self._rolled_out = False
+        self._v0w0 = (v0, w0)
         n_a = len(self.actions)
         ok = np.ones(n_a, bool)
         r_near = rf[near]
@@ -316,6 +320,7 @@ class SafetyShield:
             cull = (max(abs(v0), self._v_table_max) * float(self.t[ks - 1]) + reach_s) * (1 + 1e-9) + 1e-9
             pts = rows[near & (rf < cull)] if cull < self.reach else rows[near]
             if len(pts):
+                self._ensure_rollouts()
                 d2 = np.minimum.reduce(pts @ self._xy1[:, : ks * n_a], axis=0)
                 d2 += self._norm2[: ks * n_a]
                 ok = ~np.logical_or.reduce((d2 < reach_s2).reshape(ks, n_a), axis=0)
@@ -329,6 +334,7 @@ class SafetyShield:
             travel = max(abs(v0), self._v_table_max) * p.horizon_s
             keep = gap - np.abs(mvel) * p.horizon_s < (travel + p.robot_radius_m + p.margin_m) * (1 + 1e-9) + 1e-9
             if keep.any():
+                self._ensure_rollouts()
                 if not keep.all():
                     mz, mvel, mrad = mz[keep], mvel[keep], mrad[keep]
                 traj = self._traj
@@ -359,10 +365,16 @@ class SafetyShield:
             self._steps_clear = self._compute_steps_clear()
         return self._steps_clear
 
+    def _ensure_rollouts(self) -> None:
+        if not self._rolled_out:
+            self._rollouts(*self._v0w0)
+            self._rolled_out = True
+
     def _compute_steps_clear(self) -> np.ndarray:
         n_a, n_t = len(self.actions), self.p.steps
         viol = np.zeros((n_t, n_a), bool)
         if self._last_near is not None:
+            self._ensure_rollouts()
             d2 = np.minimum.reduce(self._last_rows[self._last_near] @ self._xy1, axis=0)
             d2 += self._norm2
             viol |= (d2 < self._last_reach2).reshape(n_t, n_a)

@@ -168,12 +168,15 @@ class BatchedOnlineMap:
         turn = st.turn
         shift = np.round((yaw + angle_min) / angle_increment).astype(np.int64) % turn
         beam_of_bin = (np.arange(turn)[None, :] - shift[:, None]) % turn  # (k, turn)
-        fl = np.where(beam_of_bin < beams, np.take_along_axis(free_len, np.minimum(beam_of_bin, beams - 1), axis=1),
-                      0.0)
+        rows = (np.arange(k) * beams)[:, None]
+        if beams >= turn:  # a full turn: every bin has its beam (flat gathers, not take_along_axis)
+            fl = free_len.reshape(-1)[rows + beam_of_bin]
+        else:
+            fl = np.where(beam_of_bin < beams, free_len.reshape(-1)[rows + np.minimum(beam_of_bin, beams - 1)], 0.0)
         # cells of bin q with distance < its free length, from the per-bin table of counts (free lengths
         # rounded down to STEP_M: a cell is never cleared beyond the return)
         level = np.minimum((fl * (1.0 / _STEP_M)).astype(np.int64), st.levels - 1)
-        count = st.count[np.arange(turn)[None, :], level].ravel()
+        count = st.count.reshape(-1)[(np.arange(turn) * st.levels)[None, :] + level].ravel()
         begin = np.broadcast_to(st.bin_start[None, :], (k, turn)).ravel()
         total = int(count.sum())
         ri = np.floor((y - oy) / res).astype(np.int64)
@@ -197,5 +200,10 @@ class BatchedOnlineMap:
         self.updates[idx] += 1
 
     def occupied(self, i: int | np.ndarray | slice = slice(None)) -> np.ndarray:
+        if isinstance(i, np.ndarray) and i.ndim == 1 and 2 * i.size >= self.n:
+            # most of the grids: compare in place and pick the rows (a bool gather, not a float32 copy)
+            full: np.ndarray = self.logodds >= self.cfg.occupied_logodds
+            rows: np.ndarray = full[i]
+            return rows
         out: np.ndarray = self.logodds[i] >= self.cfg.occupied_logodds
         return out

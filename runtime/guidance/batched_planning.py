@@ -24,11 +24,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hdlrm.runtime.guidance.costmap import Costmap, GridGeometry
+from hdlrm.runtime.guidance.costmap import inflation_tables, squared_obstacle_distance
 from hdlrm.runtime.guidance.planner import DELTA
 
 _OFFS = np.array([(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)], np.int64)
 _LEN = np.array([math.hypot(int(a), int(b)) for a, b in _OFFS])
+_LEN_COL = _LEN[:, None]
 _hypot = np.frompyfunc(math.hypot, 2, 1)  # math.hypot element-wise: np.hypot differs from it in the last bit
 
 
@@ -56,7 +57,7 @@ def distance_fields(blocked: np.ndarray, cost: np.ndarray, goal_cells: np.ndarra
     half, dist, stamp, hflat = ws.arrays(nb, h, w)
     half[:, 1:-1, 1:-1] = np.where(blocked, np.inf, 0.5 * cost)
     half_f = half.reshape(-1)
-    offs = _OFFS[:, 0] * stride + _OFFS[:, 1]
+    offs_col = (_OFFS[:, 0] * stride + _OFFS[:, 1])[:, None]
     dist.fill(np.inf)
     base = np.arange(nb, dtype=np.int64) * cells
     g = np.asarray(goal_cells, np.int64)
@@ -84,11 +85,12 @@ def distance_fields(blocked: np.ndarray, cost: np.ndarray, goal_cells: np.ndarra
     lo = np.empty(nb)
     guided = toward_stop and stop_cells is not None
     nlive = nb
-    for _ in range(max_iterations):
+    iterations = 0
+    for iterations in range(max_iterations):  # noqa: B007 (the count is kept for WaveScratch.iterations)
         if pending.size == 0:
             break
-        dp = dist[pending]
-        key = dp + hflat[pending] if guided else dp
+        dp = dist.take(pending)
+        key = dp + hflat.take(pending) if guided else dp
         if nlive == 1:  # one wave left (the longest): no per-grid bookkeeping
             g1 = int(np.flatnonzero(live)[0])
             low = float(key.min())
@@ -109,18 +111,26 @@ def distance_fields(blocked: np.ndarray, cost: np.ndarray, goal_cells: np.ndarra
                 pending, dp, key, grid = pending[keep], dp[keep], key[keep], grid[keep]
                 if pending.size == 0:
                     break
-            sel = key <= lo[grid] + delta
-        front, df = pending[sel], dp[sel]
-        rest = pending[~sel]
-        nbr = front[:, None] + offs[None, :]
-        cand = df[:, None] + _LEN[None, :] * (half_f[front][:, None] + half_f[nbr])
-        better = cand < dist[nbr]
-        nbr, cand = nbr[better], cand[better]
+            sel = key <= lo.take(grid) + delta
+        # planner.Wavefront.run's inner loop: take / compress (less call overhead than fancy and boolean
+        # indexing), (8, front) direction-major candidates, the edge cost in place -- the same float
+        # operations (length x (half + half) + distance), so the same distances
+        front, df = pending.compress(sel), dp.compress(sel)
+        rest = pending.compress(~sel)
+        nbr = offs_col + front
+        cand = half_f.take(nbr)
+        cand += half_f.take(front)
+        cand *= _LEN_COL
+        cand += df
+        better = (cand < dist.take(nbr)).ravel()
+        nbr, cand = nbr.ravel().compress(better), cand.ravel().compress(better)
         np.minimum.at(dist, nbr, cand)
-        pending = np.concatenate([rest, nbr]) if rest.size else nbr
-        k = np.arange(pending.size)
+        pending = np.concatenate((rest, nbr)) if rest.size else nbr
+        k = ws.arange(pending.size)
         stamp[pending] = k
-        pending = pending[stamp[pending] == k]
+        pending = pending.compress(stamp.take(pending) == k)
+    ws.iterations = iterations
+    ws.bounds = settled_below.copy()  # in d + h (to the stop cell) units with toward_stop
     out = dist.reshape(nb, h + 2, w + 2)[:, 1:-1, 1:-1].copy()
     hh = hflat.reshape(nb, h + 2, w + 2)[:, 1:-1, 1:-1]
     for gb in map(int, np.nonzero(np.isfinite(settled_below))[0]):
@@ -137,6 +147,11 @@ class WaveScratch:
         self._half = self._dist = self._hflat = np.zeros(0)
         self._stamp = np.zeros(0, np.int64)
         self._tables: dict[tuple[int, int], np.ndarray] = {}
+        self.iterations = 0  # the last wave's iterations (bench and tests)
+        self._arange = np.arange(0, dtype=np.int64)
+        #: the last wave's stopping bound per grid (inf: no early stop): a cell left inf by a wave toward the
+        #: robot has distance + straight-line distance to its stop cell above it (paths_still_valid's lower bound)
+        self.bounds = np.zeros(0)
 
     def arrays(self, nb: int, h: int, w: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(half costs (nb, h + 2, w + 2) with an inf ring, dist, stamp, hflat), the last three flat."""
@@ -149,6 +164,12 @@ class WaveScratch:
         half[:, 0, :] = half[:, -1, :] = np.inf
         half[:, :, 0] = half[:, :, -1] = np.inf
         return half, self._dist[:size], self._stamp[:size], self._hflat[:size]
+
+    def arange(self, n: int) -> np.ndarray:
+        """0 .. n - 1 (a view of a kept array: the wave's de-duplication stamps)."""
+        if n > self._arange.size:
+            self._arange = np.arange(max(n, 2 * self._arange.size), dtype=np.int64)
+        return self._arange[:n]
 
     def hypot_table(self, h: int, w: int) -> np.ndarray:
         t = self._tables.get((h, w))
@@ -167,6 +188,24 @@ def pooled_costmaps(occupied: np.ndarray, factor: int, robot_radius_cells: float
     each (B, ceil(H / factor), ceil(W / factor)). Pooling first makes inflation ``factor``^2 cheaper than
     inflating the fine grid and pooling (costmap.planning_costmap); pass a radius grown by the pooling's
     reach to block at least the cells that would block."""
+    occ = pool_occupied(occupied, factor)
+    nb, hc, wc = occ.shape
+    # inflation by the runtime's own Costmap.from_occupied rule (cells of size 1, so its radii are these cell
+    # counts; the same blocked cells and costs as the single-robot planner's inflation, tested). The grids
+    # are inflated in one pass, stacked with obstacle-free gaps wider than the inflation radius between them
+    # (the separable distance reaches no farther, so no grid sees another's obstacles), and blocked / cost
+    # are looked up per squared distance (costmap.inflation_tables) instead of computed per cell
+    cap, blocked_t, cost_t = inflation_tables(float(robot_radius_cells), float(inflation_cells), float(cost_scale))
+    gap = int(math.floor(cap)) + 1
+    stack = np.zeros((nb, hc + gap, wc), bool)
+    stack[:, :hc] = occ
+    d2 = squared_obstacle_distance(stack.reshape(nb * (hc + gap), wc), cap).reshape(nb, hc + gap, wc)[:, :hc]
+    return blocked_t[d2], cost_t[d2], occ
+
+
+def pool_occupied(occupied: np.ndarray, factor: int) -> np.ndarray:
+    """B occupancy grids (B, H, W) bool max-pooled by ``factor``: (B, ceil(H / factor), ceil(W / factor)), a
+    coarse cell occupied if any of its fine cells is (the obstacles :func:`pooled_costmaps` inflates)."""
     nb, h, w = occupied.shape
     f = max(1, int(factor))
     hc, wc = -(-h // f), -(-w // f)
@@ -186,15 +225,8 @@ def pooled_costmaps(occupied: np.ndarray, factor: int, robot_radius_cells: float
                     occ |= pad[:, di::f, dj::f]
     else:
         occ = occupied.copy()
-    # inflation on each coarse grid by the runtime's own Costmap.from_occupied (cells of size 1, so its radii
-    # are these cell counts): the same blocked cells and costs as the single-robot planner's inflation
-    unit = GridGeometry(0.0, 0.0, 1.0, wc, hc)
-    blocked = np.empty((nb, hc, wc), bool)
-    cost = np.empty((nb, hc, wc), np.float32)
-    for b in range(nb):
-        cm = Costmap.from_occupied(occ[b], unit, robot_radius_cells, inflation_cells, cost_scale)
-        blocked[b], cost[b] = cm.blocked, cm.cost
-    return blocked, cost, occ
+    out: np.ndarray = occ
+    return out
 
 
 @dataclass
@@ -501,3 +533,117 @@ def path_blocked(fs: FieldStack, idx: np.ndarray, x: np.ndarray, y: np.ndarray, 
     flat = (idx[:, None, None] * hh + np.where(inside, ii, 0)) * ww + np.where(inside, jj, 0)
     hit = (grids.reshape(-1)[flat] >= threshold) & inside
     return ok & hit.any(axis=(1, 2)), ok
+
+
+def _dilate_square(mask: np.ndarray, r: int) -> np.ndarray:
+    """(B, H, W) bool grown by ``r`` cells in rows and columns (a (2r + 1)^2 square, separable)."""
+    out = mask.copy()
+    for s in range(1, r + 1):
+        out[:, s:, :] |= mask[:, :-s, :]
+        out[:, :-s, :] |= mask[:, s:, :]
+    rows = out.copy()
+    for s in range(1, r + 1):
+        out[:, :, s:] |= rows[:, :, :-s]
+        out[:, :, :-s] |= rows[:, :, s:]
+    return out
+
+
+def _path_costs(fs: FieldStack, idx: np.ndarray, pts: np.ndarray, npts: np.ndarray,
+                obstacles: list[np.ndarray], tables: tuple[float, np.ndarray, np.ndarray]) -> list[np.ndarray]:
+    """The cost (the planner's edge sum: length x (half cost + half cost)) of each robot's descent ``pts``
+    (from :func:`descend`; point 0 is the robot itself, the path starts at point 1) on each costmap that
+    :func:`pooled_costmaps` builds from coarse ``obstacles`` (n, h, w), inf where a path cell is blocked
+    there. Only the path's cells are inflated: each cell's squared distance to the nearest obstacle in the
+    box of the inflation radius (what squared_obstacle_distance computes), then the same lookup tables
+    (``tables`` = costmap.inflation_tables), so the costs are those of the whole costmap."""
+    n, k = pts.shape[0], pts.shape[1]
+    if k < 3:
+        return [np.zeros(n) for _ in obstacles]
+    _, h, w = obstacles[0].shape
+    cap, blocked_t, cost_t = tables
+    r = int(math.floor(cap))
+    ci, cj = fs.cells_of(np.repeat(idx, k - 1), pts[:, 1:, 0].ravel(), pts[:, 1:, 1].ravel())
+    base = np.repeat(np.arange(n) * (h * w), k - 1)
+    di, dj = np.mgrid[-r: r + 1, -r: r + 1]
+    di, dj = di.ravel(), dj.ravel()
+    a, b = ci[:, None] + di[None, :], cj[:, None] + dj[None, :]  # (cells, box)
+    inside = (a >= 0) & (a < h) & (b >= 0) & (b < w)
+    at = np.where(inside, base[:, None] + a * w + b, 0)
+    sq = np.where(inside, (di * di + dj * dj)[None, :], 2 * r * r + 1)  # the sentinel: none in the box
+    d2 = [np.where(o.reshape(-1)[at], sq, 2 * r * r + 1).min(axis=1) for o in obstacles]
+    ci, cj = ci.reshape(n, k - 1), cj.reshape(n, k - 1)
+    length = np.hypot(np.diff(ci, axis=1), np.diff(cj, axis=1))
+    inside = np.arange(k - 2)[None, :] < (npts - 2)[:, None]  # edges between the path's own cells
+    out = []
+    for d in d2:
+        half = np.where(blocked_t[d], np.inf, 0.5 * cost_t[d].astype(np.float64)).reshape(n, k - 1)
+        edge = np.where(inside, half[:, :-1] + half[:, 1:], 0.0) * length
+        out.append(edge.sum(axis=1) + np.where(np.isinf(half[:, 0]), np.inf, 0.0))
+    return out
+
+
+def paths_still_valid(fs: FieldStack, idx: np.ndarray, x: np.ndarray, y: np.ndarray, obstacles: np.ndarray,
+                      robot_radius_cells: float, inflation_cells: float, cost_scale: float = 3.0,
+                      tolerance: float = 0.0, bounds: np.ndarray | None = None, stops: np.ndarray | None = None
+                      ) -> np.ndarray:
+    """Can robot idx keep following its field, computed on the coarse obstacles ``fs.vis`` (inflated by
+    :func:`pooled_costmaps`' rule with these radii), now that the obstacles are ``obstacles`` (n, h, w)? True
+    when its current path (the descent from its cell to the goal) costs, on the costmap now, at most ``1 +
+    tolerance`` times a lower bound of the best path a fresh plan could find. (n,) bool.
+
+    The current path is costed on both costmaps (at its own cells only, :func:`_path_costs`; inf if a cell is
+    blocked now); its cost now, less what it exceeded the robot's distance by before (a descent to the
+    smallest neighbour can cost a little more than the distance), is compared with min(d_old(robot), m). A
+    path that avoids every cell whose cost can have fallen costs at least what it cost before, so at least
+    the robot's old distance. Costs can fall only within the inflation box of a vanished obstacle (cells
+    A); a path that enters A first reaches, from the goal's side, a neighbour y of A through cells whose
+    costs did not fall, so it costs at least old_d(y) + |y - robot| (each step costs at least its length),
+    and m is the least of that over A grown by one. old_d(y) is the field's value where it is final; where
+    the wave stopped before y, the larger of the straight-line distance to the goal cell and ``bounds - |y -
+    stops|`` (the stopping bound and stop cell of the wave toward the robot, :attr:`WaveScratch.bounds`: an
+    unreached cell's distance + straight-line distance to the stop cell exceeds the bound). ``tolerance``
+    0: keep only a path a fresh plan cannot improve on. A robot off its field is never valid here."""
+    n = len(idx)
+    out = np.zeros(n, bool)
+    if n == 0:
+        return out
+    nb, h, w = obstacles.shape
+    ci, cj = fs.cells_of(idx, x, y)
+    dr = fs.value(idx, ci, cj)
+    cand = (fs.shape[idx, 0] == h) & (fs.shape[idx, 1] == w) & np.isfinite(dr)
+    todo = np.nonzero(cand)[0]
+    if todo.size == 0:
+        return out
+    e = idx[todo]
+    tables = inflation_tables(float(robot_radius_cells), float(inflation_cells), float(cost_scale))
+    old = fs.vis[e, :h, :w]
+    pts, npts, ok = descend(fs, e, x[todo], y[todo], math.inf)
+    new_cost, old_cost = _path_costs(fs, e, pts, npts, [obstacles[todo], old], tables)
+    with np.errstate(invalid="ignore"):
+        now = new_cost - (old_cost - dr[todo])
+    # where a fresh plan could be cheaper: within the inflation box of a vanished obstacle
+    vanished = old & ~obstacles[todo]
+    least = np.full(todo.size, np.inf)
+    has = np.nonzero(vanished.reshape(todo.size, -1).any(axis=1))[0]
+    if has.size:
+        near = _dilate_square(vanished[has], int(math.floor(tables[0])) + 1)
+        b, i, j = np.nonzero(near)
+        eb = e[has][b]
+        d_old = fs.dist[eb, i + 1, j + 1]
+        lb = d_old
+        fin = np.isfinite(d_old)
+        if not fin.all():
+            gi, gj = fs.goal_cell[eb, 0], fs.goal_cell[eb, 1]
+            eu = np.hypot(i - gi, j - gj)
+            if bounds is not None and stops is not None:
+                bd, st = bounds[todo][has][b], stops[todo][has][b]
+                known = np.isfinite(bd) & (st[:, 0] >= 0)
+                eu = np.where(known, np.maximum(eu, np.where(known, bd, 0.0) - np.hypot(i - st[:, 0], j - st[:, 1])),
+                              eu)
+            lb = np.where(fin, d_old, eu)
+        part = np.full(has.size, np.inf)
+        np.minimum.at(part, b, lb + np.hypot(i - ci[todo][has][b], j - cj[todo][has][b]))
+        least[has] = part
+    best = np.minimum(dr[todo], least)
+    out[todo] = ok & np.isfinite(now) & (now <= (1.0 + tolerance) * best + 1e-9)
+    return out

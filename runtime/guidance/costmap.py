@@ -155,6 +155,20 @@ def _inflate(dist: np.ndarray, r_cells: float, infl_cells: float, cost_scale: fl
     return blocked, cost
 
 
+@functools.lru_cache(maxsize=16)
+def inflation_tables(robot_radius_cells: float, inflation_cells: float, cost_scale: float = 3.0
+                     ) -> tuple[float, np.ndarray, np.ndarray]:
+    """:meth:`Costmap.from_occupied`'s blocked and cost per squared obstacle distance (the index of
+    :func:`squared_obstacle_distance`'s result), for radii in cells: (cap in cells, blocked table, cost
+    table). ``table[squared_obstacle_distance(occ, cap)]`` is the costmap from_occupied builds on a grid of
+    unit cells (the same elementwise :func:`_inflate` of the same distances), by two lookups."""
+    r_cells, infl_cells = _inflation_cells(1.0, robot_radius_cells, inflation_cells)
+    blocked, cost = _inflate(_distance_table(infl_cells)[2], r_cells, infl_cells, cost_scale)
+    blocked.setflags(write=False)
+    cost.setflags(write=False)
+    return infl_cells, blocked, cost
+
+
 @dataclass
 class Costmap:
     """What the planner searches: ``blocked`` cells (the obstacle inflated by the robot radius) and a

@@ -11,8 +11,10 @@ import pytest
 from hdlrm.runtime.guidance.batched_map import BatchedOnlineMap
 from hdlrm.runtime.guidance.batched_planning import (
     FieldStack,
+    WaveScratch,
     distance_fields,
     path_blocked,
+    paths_still_valid,
     pooled_costmaps,
     subgoals,
 )
@@ -145,6 +147,22 @@ def test_pooled_costmap_blocks_at_least_what_the_fine_inflation_blocks() -> None
     assert (cost >= 1.0).all() and cost.max() == pytest.approx(4.0)
 
 
+def test_pooled_costmaps_inflate_each_grid_as_the_runtime_costmap_does() -> None:
+    # the grids are inflated in one stacked call: each must equal Costmap.from_occupied on its own grid
+    from hdlrm.runtime.guidance.costmap import Costmap, GridGeometry
+
+    rng = np.random.default_rng(1)
+    occ = rng.random((5, 60, 44)) < 0.02
+    occ[1] = False  # an empty grid between two others
+    occ[2, 0, :] = occ[3, -1, :] = True  # obstacles on the edges next to the neighbouring grids
+    radius = (0.22 + 0.1 * math.sqrt(2.0)) / 0.2
+    blocked, cost, pooled = pooled_costmaps(occ, 2, radius, 3.0)
+    for b in range(5):
+        ref = Costmap.from_occupied(pooled[b], GridGeometry(0.0, 0.0, 1.0, 22, 30), radius, 3.0)
+        np.testing.assert_array_equal(blocked[b], ref.blocked)
+        np.testing.assert_array_equal(cost[b], ref.cost)
+
+
 def test_path_blocked_sees_a_new_obstacle_on_the_path_ahead() -> None:
     sc, pl = planners()[0]
     fs = stack_of([(sc, pl)])
@@ -233,3 +251,50 @@ def test_batched_map_returns_are_not_cleared_by_their_own_scan_and_bad_input() -
     g = bm.geometry(0)
     hi2, hj2 = g.cell_of(-2.0, 0.0)
     assert bm.logodds[0, hi2, hj2] == pytest.approx(3.5)
+
+
+ROBOT_CELL, GOAL_CELL = (20, 5), (20, 55)
+
+
+def online_field(obstacles: np.ndarray) -> tuple[FieldStack, WaveScratch, float]:
+    """A field toward the robot (as the simulator's online replans compute it) on coarse obstacles (40, 60)
+    at 0.2 m; returns it, the wave's scratch (stopping bound) and the robot's distance."""
+    blocked, cost, occ = pooled_costmaps(obstacles[None], 1, 1.8, 3.0)
+    ws = WaveScratch()
+    dist = distance_fields(blocked, cost, np.array([GOAL_CELL]), np.array([ROBOT_CELL]), stop_margin=15.0,
+                           toward_stop=True, scratch=ws)
+    fs = FieldStack.empty(1)
+    gx, gy = (GOAL_CELL[1] + 0.5) * 0.2, (GOAL_CELL[0] + 0.5) * 0.2
+    fs.set(0, dist[0], occ[0], (0.0, 0.0), 0.2, GOAL_CELL, (gx, gy))
+    return fs, ws, float(dist[0][ROBOT_CELL])
+
+
+def still_valid(fs: FieldStack, ws: WaveScratch, obstacles: np.ndarray) -> bool:
+    x, y = (ROBOT_CELL[1] + 0.5) * 0.2, (ROBOT_CELL[0] + 0.5) * 0.2
+    out = paths_still_valid(fs, np.array([0]), np.array([x]), np.array([y]), obstacles[None], 1.8, 3.0,
+                            bounds=ws.bounds, stops=np.array([ROBOT_CELL]))
+    return bool(out[0])
+
+
+def test_a_periodic_replan_is_skipped_only_when_no_cheaper_path_can_exist() -> None:
+    wall = np.zeros((40, 60), bool)
+    wall[:, 30] = True
+    wall[2:5, 30] = False  # the only door, far from the straight line: the path detours
+    fs, ws, d_old = online_field(wall)
+    assert still_valid(fs, ws, wall)  # nothing changed
+    far = wall.copy()
+    far[37, 50] = True  # a new obstacle far from the path: it only makes other paths dearer
+    assert still_valid(fs, ws, far)
+    _, _, d_far = online_field(far)
+    assert d_far == pytest.approx(d_old, abs=1e-9)  # what the fresh plan would have found
+    door = wall.copy()
+    door[3, 30] = True  # the door half shut: the path costs more now
+    assert not still_valid(fs, ws, door)
+    shortcut = wall.copy()
+    shortcut[17:24, 30] = False  # a door opens on the straight line: a fresh plan is much cheaper
+    assert not still_valid(fs, ws, shortcut)
+    _, _, d_new = online_field(shortcut)
+    assert d_new < d_old - 5.0
+    off = wall.copy()
+    off[ROBOT_CELL[0] - 1: ROBOT_CELL[0] + 2, ROBOT_CELL[1] - 1: ROBOT_CELL[1] + 2] = True  # the robot's cell
+    assert not still_valid(fs, ws, off)

@@ -278,6 +278,11 @@ class GuidanceConfig:
     inflation_m: float = _ranged(0.6, 0.0, 10.0)
     #: Cell size the planner searches (the map is max-pooled to it); 0 = the map's own resolution.
     plan_resolution_m: float = _ranged(0.2, 0.0, 2.0)
+    #: Online map: replan when an obstacle the map has seen lies on this much of the current path ahead.
+    blocked_ahead_m: float = _ranged(3.0, 0.0, 50.0)
+    #: A replan computes the distance field until the robot's distance is final plus this much path, so a
+    #: robot that drifts a little stays on the field (beyond it the wave is continued or the plan renewed).
+    plan_margin_m: float = _ranged(3.0, 0.0, 50.0)
     #: Online map: square side (bounded, re-centred on the robot) and cell size.
     online_size_m: float = _ranged(40.0, 2.0, 500.0)
     online_resolution_m: float = _ranged(0.1, 0.01, 2.0)

@@ -293,7 +293,7 @@ class Guidance:
             elif not (same_goal and pl is not None and pl.repair(cm, rx, ry)):
                 # (changed obstacles, same goal and grid -- the online map after new scans, an updated SLAM
                 # map: the repair keeps the part of the wave the changes cannot reach and recomputes the rest)
-                pl = FieldPlanner(cm, (gx, gy), start_xy=(rx, ry))
+                pl = FieldPlanner(cm, (gx, gy), start_xy=(rx, ry), margin_m=self.cfg.plan_margin_m)
             self._timing(self.plan_ms, time.perf_counter() - t0)
             self._planner, self._planner_key, self._planner_t = pl, key, now
             self._planner_goal_key = goal_key
@@ -305,10 +305,10 @@ class Guidance:
         return SubGoal(ox, oy, src, now, goal.seq)
 
     def _blocked_ahead(self, pl: FieldPlanner, x: float, y: float) -> bool:
-        """Online map only: has the map seen an obstacle on the next 3 m of the current path?"""
+        """Online map only: has the map seen an obstacle on the next ``blocked_ahead_m`` of the current path?"""
         if self.online is None or self._planner_key is None or self._planner_key[0] != "online":
             return False
-        path = pl.path_from(x, y, 3.0)
+        path = pl.path_from(x, y, self.cfg.blocked_ahead_m)
         occ = self.online.occupied()
         geo = self.online.geometry
         probe = Costmap(geo, occ, np.ones(occ.shape, np.float32))

@@ -19,7 +19,7 @@ calls cost more than the arithmetic.
   robots; an episode that starts between ticks drives to its goal until the next one, as the runtime's
   loop does before its first sub-goal). A tick replans when there is no plan yet, the map was re-centred,
   the plan is ``replan_period_s`` old (1 s), the robot is off the computed field, or an obstacle seen on
-  the map lies on the next ``BLOCKED_AHEAD_M`` of the path -- the runtime's rules. Replans are bounded to
+  the map lies on the next ``blocked_ahead_m`` of the path -- the runtime's rules. Replans are bounded to
   ``max_replans_per_step`` per vector step (forced ones first, then the oldest plans; a deferred env keeps
   following its previous plan) and batched into one wavefront; they search the map max-pooled to
   ``plan_resolution_m`` with the robot radius grown by the pooling (a superset of the cells the runtime's
@@ -43,6 +43,8 @@ from hdlrm.runtime.guidance.batched_planning import (
     WaveScratch,
     distance_fields,
     path_blocked,
+    paths_still_valid,
+    pool_occupied,
     pooled_costmaps,
     subgoals,
 )
@@ -114,9 +116,6 @@ def true_occupancy(sc: Scenario, resolution_m: float = 0.1, margin_m: float = 0.
 #: The runtime's guidance defaults ([guidance] in deploy/runtime.toml): the one place the simulator's
 #: look-ahead, planner and online-guidance timing come from.
 _RUNTIME = GuidanceConfig()
-#: The runtime engine replans when a newly seen obstacle lies on this much of the path ahead
-#: (Guidance._blocked_ahead in runtime/guidance/guidance.py).
-BLOCKED_AHEAD_M = 3.0
 
 
 @dataclass
@@ -125,6 +124,10 @@ class SimGuidanceConfig:
     robot_radius_m: float = _RUNTIME.robot_radius_m
     inflation_m: float = _RUNTIME.inflation_m
     plan_resolution_m: float = _RUNTIME.plan_resolution_m
+    #: online: replan when a seen obstacle lies on this much of the path ahead, and compute the field this
+    #: much path beyond the robot (the runtime engine's rules, GuidanceConfig.blocked_ahead_m / plan_margin_m)
+    blocked_ahead_m: float = _RUNTIME.blocked_ahead_m
+    plan_margin_m: float = _RUNTIME.plan_margin_m
     resolution_m: float = _RUNTIME.online_resolution_m  # the true map's and the online map's cell size
     #: online: the guidance tick rate (mapping, replanning checks, the sub-goal) and the replanning period,
     #: in sim time, as the runtime's guidance thread
@@ -136,6 +139,10 @@ class SimGuidanceConfig:
     #: online: at most this many periodic replans per vector step over all envs (forced ones always run:
     #: first plan, re-centred map, off the field, path blocked); the rest wait for the next period
     max_replans_per_step: int = 64
+    #: online: a periodic replan is skipped when the env's current path, costed on the costmap now, is within
+    #: 1 + this of a lower bound of every path a fresh plan could find (batched_planning.paths_still_valid;
+    #: 0 = only when the replan cannot find a cheaper path)
+    keep_tolerance: float = 0.0
     online_map: OnlineMapConfig = field(default_factory=OnlineMapConfig)
 
 
@@ -156,6 +163,7 @@ class SimGuidance:
         self.subgoal = np.zeros((n_envs, 2))
         self.no_path = 0  # steps on which an env had no path (it was given the goal itself)
         self.replans = 0
+        self.kept = 0  # periodic replans skipped: the field could not change near the robot's path
         self.deferred = 0  # online replans that waited for a later step (the per-step bound)
         self.triggers: dict[str, int] = {"first": 0, "recentred": 0, "period": 0, "off_field": 0, "blocked": 0,
                                          "no_path": 0}
@@ -167,6 +175,10 @@ class SimGuidance:
         self._plan_step = np.zeros(n_envs, np.int64)  # episode step of each env's last plan
         self._plan_recentre = np.zeros(n_envs, np.int64)
         self._has_plan = np.zeros(n_envs, bool)
+        #: online: each field's wave stop cell and stopping bound (paths_still_valid's lower bound where the
+        #: wave stopped before a cell)
+        self._stop = np.full((n_envs, 2), -1, np.int64)
+        self._bound = np.full(n_envs, np.inf)
         self._held = np.zeros((n_envs, 2))  # online: the last tick's sub-goal (or the goal: no path)
         self._wave = WaveScratch()
         self._clock = 0  # apply() calls = control steps: the guidance ticks every tick_steps of them
@@ -213,13 +225,11 @@ class SimGuidance:
         """New fields for envs idx: their online maps as costmaps at the planning resolution (obstacles
         max-pooled, then inflated on the coarse grid with the robot radius grown by the pooling's reach, so
         every coarse cell the runtime's fine-grid inflation + pooling blocks is blocked here too), one batched
-        wavefront, stopped once each robot's cell is final + 3 m (FieldPlanner's margin)."""
+        wavefront, stopped once each robot's cell is final + ``plan_margin_m`` (FieldPlanner's margin)."""
         assert self.maps is not None
         c, m = self.cfg, self.maps
-        f = max(1, int(round(c.plan_resolution_m / m.res)))
-        cres = m.res * f
-        radius = c.robot_radius_m + (f - 1) * m.res * math.sqrt(2.0)
-        blocked, cost, occ = pooled_costmaps(m.occupied(idx), f, radius / cres, c.inflation_m / cres)
+        f, cres = self._plan_grid()
+        blocked, cost, occ, radius = self._costmaps(idx)
         goals, stops, rows = [], [], []
         snap = max(1, int(round(0.6 / cres)))
         for k, i in enumerate(map(int, idx)):
@@ -244,12 +254,51 @@ class SimGuidance:
         if not rows:
             return
         sel = np.array(rows)
-        dist = distance_fields(blocked[sel], cost[sel], np.array(goals), np.array(stops), stop_margin=3.0 / cres,
-                               toward_stop=True, scratch=self._wave)
+        dist = distance_fields(blocked[sel], cost[sel], np.array(goals), np.array(stops),
+                               stop_margin=c.plan_margin_m / cres, toward_stop=True, scratch=self._wave)
         for r, k in enumerate(rows):
             i = int(idx[k])
+            self._bound[i], self._stop[i] = self._wave.bounds[r], stops[r]
             self.fields.set(i, dist[r], occ[k], (float(m.origin[i, 0]), float(m.origin[i, 1])), cres, goals[r],
                             (float(goal[i, 0]), float(goal[i, 1])))
+
+    def _plan_grid(self) -> tuple[int, float]:
+        """(pooling factor, planning cell size) of the online replans."""
+        assert self.maps is not None
+        f = max(1, int(round(self.cfg.plan_resolution_m / self.maps.res)))
+        return f, self.maps.res * f
+
+    def _costmaps(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """Envs idx's online maps as planning costmaps (blocked, cost, obstacles) and the robot radius they
+        were inflated with: obstacles max-pooled to the planning resolution, then inflated on the coarse
+        grid with the radius grown by the pooling's reach, so every coarse cell the runtime's fine-grid
+        inflation + pooling blocks is blocked here too."""
+        assert self.maps is not None
+        c, m = self.cfg, self.maps
+        f, cres = self._plan_grid()
+        radius = c.robot_radius_m + (f - 1) * m.res * math.sqrt(2.0)
+        blocked, cost, occ = pooled_costmaps(m.occupied(idx), f, radius / cres, c.inflation_m / cres)
+        return blocked, cost, occ, radius
+
+    def _still_valid(self, idx: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Periodic replans that a fresh plan could not improve on by more than ``keep_tolerance``
+        (batched_planning.paths_still_valid: the robot is on its field and its current path, costed on
+        the map now, is within the tolerance of a lower bound of any new path) are skipped: the env keeps
+        the field it follows. Counted in ``kept``."""
+        assert self.maps is not None
+        m = self.maps
+        valid = np.zeros(len(idx), bool)
+        have = self.fields.valid[idx] & (self._plan_recentre[idx] == m.recentred[idx])
+        if have.any():
+            sel = idx[have]
+            c = self.cfg
+            f, cres = self._plan_grid()
+            radius = c.robot_radius_m + (f - 1) * m.res * math.sqrt(2.0)
+            valid[have] = paths_still_valid(self.fields, sel, x[sel], y[sel], pool_occupied(m.occupied(sel), f),
+                                            radius / cres, c.inflation_m / cres, tolerance=c.keep_tolerance,
+                                            bounds=self._bound[sel], stops=self._stop[sel])
+        self.kept += int(valid.sum())
+        return valid
 
     def _online_tick(self, idx: np.ndarray, sim: Any, x: np.ndarray, y: np.ndarray, goal: np.ndarray) -> None:
         assert self.maps is not None
@@ -270,7 +319,7 @@ class SimGuidance:
         if field_ok.any():
             sel = idx[field_ok]
             blocked, reach = path_blocked(self.fields, sel, x[sel], y[sel], m.logodds, m.cfg.occupied_logodds,
-                                          m.origin, m.res, BLOCKED_AHEAD_M)
+                                          m.origin, m.res, self.cfg.blocked_ahead_m)
             rows = np.nonzero(field_ok)[0]
             why[rows[~reach & (why[rows] == "")]] = "off_field"
             why[rows[blocked & (why[rows] == "")]] = "blocked"
@@ -286,6 +335,7 @@ class SimGuidance:
         due = np.zeros(len(idx), bool)
         if self._clock % period == 0:
             due = ~forced & (age * self._dt >= 0.5 * self.cfg.replan_period_s - 1e-9)
+            due[due] = ~self._still_valid(idx[due], x, y)
         why[due] = "period"
         periodic = np.nonzero(due)[0][np.argsort(-age[due], kind="stable")]
         budget = max(0, self.cfg.max_replans_per_step - self._replans_this_step)

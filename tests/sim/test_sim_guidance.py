@@ -95,8 +95,9 @@ def test_online_guidance_ticks_at_the_runtime_rate_and_replans_by_its_rules() ->
             prev = None  # a new episode's goal
     assert changed_off_tick == 0  # held between ticks
     assert g.maps is not None and (g.maps.updates == 30).all()  # one scan integrated per tick
-    # 60 steps = 6 s: every env planned once at its first tick and then about every second
-    assert g.triggers["first"] == 4 and 4 * 4 <= g.triggers["period"] <= 4 * 6
+    # 60 steps = 6 s: every env planned once at its first tick and then about every second (a periodic replan
+    # that cannot find a cheaper path than the one followed is skipped: kept)
+    assert g.triggers["first"] == 4 and 4 * 4 <= g.triggers["period"] + g.kept <= 4 * 6
     assert g.replans == sum(g.triggers.values()) and g.deferred == 0
 
 

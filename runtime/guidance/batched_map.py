@@ -58,7 +58,9 @@ class BatchedOnlineMap:
         self.origin = np.zeros((n, 2))
         self.updates = np.zeros(n, np.int64)
         self.recentred = np.zeros(n, np.int64)  # bumped on every shift of the grid (plans on it are stale)
-        self._stamp = np.zeros(n * self.size * self.size, np.int64)  # scratch: de-duplication of hit cells
+        self._stamp = np.zeros(n * self.size * self.size, np.int32)  # scratch: de-duplication of hit cells
+        self._beam_dirs: tuple[tuple[int, float, float], np.ndarray, np.ndarray] = ((0, 0.0, 0.0), np.zeros(0),
+                                                                                     np.zeros(0))
         rc = int(math.floor(c.free_range_m / c.resolution_m))
         di, dj = np.mgrid[-rc: rc + 1, -rc: rc + 1]
         dist = np.hypot(di, dj) * c.resolution_m
@@ -147,17 +149,20 @@ class BatchedOnlineMap:
         ox, oy = self.origin[idx, 0], self.origin[idx, 1]
         k = len(idx)
         # returns: their cells, once each
-        ang = angle_min + angle_increment * np.arange(beams)
-        ca, sa = np.cos(ang), np.sin(ang)  # the beam directions turned by each yaw: no cos/sin per beam and robot
+        key = (beams, angle_min, angle_increment)
+        if self._beam_dirs[0] != key:  # the beam directions of this scan layout (the same every scan)
+            ang = angle_min + angle_increment * np.arange(beams)
+            self._beam_dirs = (key, np.cos(ang), np.sin(ang))
+        ca, sa = self._beam_dirs[1], self._beam_dirs[2]  # turned by each yaw: no cos/sin per beam and robot
         cy, sy = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
         rh = np.where(hit, r, 0.0)
         hj = np.floor((x[:, None] + (cy * ca - sy * sa) * rh - ox[:, None]) / res).astype(np.int64)
         hi = np.floor((y[:, None] + (sy * ca + cy * sa) * rh - oy[:, None]) / res).astype(np.int64)
         ok = hit & (hi >= 0) & (hi < n) & (hj >= 0) & (hj < n)
         hidx = (idx[:, None] * cells + hi * n + hj)[ok]
-        order = np.arange(hidx.size)
+        order = np.arange(hidx.size, dtype=np.int32)
         self._stamp[hidx] = order
-        hidx = hidx[self._stamp[hidx] == order]
+        hidx = hidx.compress(self._stamp.take(hidx) == order)
         flat = self.logodds.reshape(-1)
         before_hits = flat[hidx]  # the cells returns end in are not cleared by the same scan
         # free space: every stencil cell short of the return of the beam nearest to its bearing. The stencil

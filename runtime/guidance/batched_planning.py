@@ -341,21 +341,10 @@ def _entry_cells(fs: FieldStack, idx: np.ndarray, i: np.ndarray, j: np.ndarray, 
     return ei, ej, ok
 
 
-Descent = tuple[np.ndarray, np.ndarray, np.ndarray]
-
-
 def descend(fs: FieldStack, idx: np.ndarray, x: np.ndarray, y: np.ndarray, max_length_m: float,
-            search_m: float = 0.6) -> Descent:
+            search_m: float = 0.6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``FieldPlanner.path_from(x, y, max_length_m)`` for robots ``idx``: points (n, K, 2) padded with each
     path's last point, point counts (n,) and ``ok`` (n,) (False: no reached cell near the robot = NoPath)."""
-    pts, npts, ok, _ = descend_with_lengths(fs, idx, x, y, max_length_m, search_m)
-    return pts, npts, ok
-
-
-def descend_with_lengths(fs: FieldStack, idx: np.ndarray, x: np.ndarray, y: np.ndarray, max_length_m: float,
-                         search_m: float = 0.6) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`descend` and the walk's length (in cells) after each of its cells, (n, K - 1): what
-    :func:`truncate_descent` needs to give the descent a shorter limit would produce."""
     n = len(idx)
     ci, cj = fs.cells_of(idx, x, y)
     ci, cj, ok = _entry_cells(fs, idx, ci, cj, search_m)
@@ -366,25 +355,22 @@ def descend_with_lengths(fs: FieldStack, idx: np.ndarray, x: np.ndarray, y: np.n
     res = fs.res[idx]
     limit = max_length_m / res
     gi, gj = fs.goal_cell[idx, 0], fs.goal_cell[idx, 1]
+    goal = (gi + 1) * wp + gj + 1
     c = np.where(ok, (ci + 1) * wp + cj + 1, wp + 1)
     length = np.zeros(n)
-    # a robot without a path never moves (its limit is -inf); the goal cell has no descent step (nothing is
-    # below 0), so the walk stops there without a test of its own
-    limit = np.where(ok, limit, -np.inf)
+    stopped = ~ok
     trail = [c]
-    walked = [length]
     count = ok.astype(np.int64)  # cells on each path
     for _ in range(cells):
-        at = base + c
-        nc = nxt.take(at)
-        move = (nc >= 0) & (length < limit)
+        stop = stopped | (c == goal) | (length >= limit)
+        nc = nxt[base + c]
+        move = ~stop & (nc >= 0)
         if not move.any():
             break
-        length = length + np.where(move, stepl.take(at), 0.0)  # + 0.0 leaves a finished length as it was
+        length = length + np.where(move, stepl[base + c], 0.0)  # + 0.0 leaves a finished length as it was
         c = np.where(move, nc, c)
         count += move
         trail.append(c)
-        walked.append(length)
     cc = np.stack(trail, axis=1)  # (n, K) padded cell indices; past a path's end: its last cell
     r_arr, c_arr = cc // wp - 1, cc % wp - 1
     o = fs.origin[idx]
@@ -399,36 +385,6 @@ def descend_with_lengths(fs: FieldStack, idx: np.ndarray, x: np.ndarray, y: np.n
     at_goal = ok & (li == gi) & (lj == gj)
     tail = np.arange(pts.shape[1])[None, :] >= (npts - 1)[:, None]  # the last point and the padding after it
     pts = np.where((tail & at_goal[:, None])[:, :, None], fs.goal[idx][:, None, :], pts)
-    return pts, npts, ok, np.stack(walked, axis=1)
-
-
-def truncate_descent(fs: FieldStack, idx: np.ndarray, pts: np.ndarray, npts: np.ndarray, ok: np.ndarray,
-                     walked: np.ndarray, max_length_m: float) -> Descent:
-    """The descent :func:`descend` would return with the shorter limit ``max_length_m``, cut from a longer
-    one (:func:`descend_with_lengths`): the walk is the same up to where the shorter one stops (the first
-    cell at which its length reaches the limit), the padding is that cell repeated."""
-    limit = max_length_m / fs.res[idx]
-    moves = np.where(ok, npts - 2, 0)
-    reached = walked >= limit[:, None]
-    first = np.where(reached.any(axis=1), np.argmax(reached, axis=1), moves)
-    m1 = np.where(ok, np.minimum(first, moves), 0)
-    n1 = np.where(ok, m1 + 2, npts)
-    width = int(m1.max()) + 2
-    col = np.minimum(np.arange(width)[None, :], (n1 - 1)[:, None])  # past the end: the last point
-    out = np.take_along_axis(pts[:, :max(width, 1)], col[:, :, None], axis=1)
-    return out, n1, ok
-
-
-def join_descents(parts: list[tuple[np.ndarray, Descent]], n: int) -> Descent:
-    """Descents of disjoint row sets (rows, descent) as one for ``n`` rows, padded to the widest."""
-    width = max(d[0].shape[1] for _, d in parts)
-    pts = np.zeros((n, width, 2))
-    npts = np.zeros(n, np.int64)
-    ok = np.zeros(n, bool)
-    for rows, (p, c, o) in parts:
-        pad = np.repeat(p[:, -1:], width - p.shape[1], axis=1)
-        pts[rows] = np.concatenate([p, pad], axis=1)
-        npts[rows], ok[rows] = c, o
     return pts, npts, ok
 
 
@@ -452,29 +408,18 @@ def _linspace(n: int) -> np.ndarray:
     return t
 
 
-def subgoal_descent_m(fs: FieldStack, idx: np.ndarray, lookahead_m: float) -> np.ndarray:
-    """How far :func:`subgoals` descends for each robot: the look-ahead plus two cells (FieldPlanner.subgoal)."""
-    out: np.ndarray = lookahead_m + 2 * fs.res[idx]
-    return out
-
-
 def subgoals(fs: FieldStack, idx: np.ndarray, x: np.ndarray, y: np.ndarray, lookahead_m: float,
-             min_lookahead_m: float = 0.4, descent: Descent | None = None) -> tuple[np.ndarray, np.ndarray]:
+             min_lookahead_m: float = 0.4) -> tuple[np.ndarray, np.ndarray]:
     """``FieldPlanner.subgoal(x, y, lookahead_m)`` for robots ``idx`` (all with a valid field). Returns
-    sub-goals (n, 2) and ``ok`` (n,) (False where the planner raises NoPath: no reached cell near the robot).
-    ``descent``: the robots' :func:`descend` to :func:`subgoal_descent_m`, if the caller has it (all robots
-    on one cell size)."""
+    sub-goals (n, 2) and ``ok`` (n,) (False where the planner raises NoPath: no reached cell near the robot)."""
     n = len(idx)
+    res = fs.res[idx]
     out = np.zeros((n, 2))
     if n == 0:
         return out, np.zeros(0, bool)
     # one descent length for all: the lookahead plus two cells of the (common) planning resolution
-    lens = subgoal_descent_m(fs, idx, lookahead_m)
+    lens = lookahead_m + 2 * res
     groups = np.unique(lens)
-    if descent is not None:
-        if len(groups) != 1:
-            raise ValueError("a precomputed descent needs one cell size for all robots")
-        return _subgoals_same_length(fs, idx, x, y, float(groups[0]), lookahead_m, min_lookahead_m, descent)
     okall = np.zeros(n, bool)
     for ln in groups:
         sel = np.nonzero(lens == ln)[0]
@@ -484,10 +429,9 @@ def subgoals(fs: FieldStack, idx: np.ndarray, x: np.ndarray, y: np.ndarray, look
 
 
 def _subgoals_same_length(fs: FieldStack, idx: np.ndarray, x: np.ndarray, y: np.ndarray, max_len: float,
-                          lookahead_m: float, min_lookahead_m: float, descent: Descent | None = None
-                          ) -> tuple[np.ndarray, np.ndarray]:
+                          lookahead_m: float, min_lookahead_m: float) -> tuple[np.ndarray, np.ndarray]:
     n = len(idx)
-    pts, npts, ok = descend(fs, idx, x, y, max_len) if descent is None else descent
+    pts, npts, ok = descend(fs, idx, x, y, max_len)
     nseg = npts - 1
     kmax = pts.shape[1] - 1
     a, b = pts[:, :-1], pts[:, 1:]
@@ -566,13 +510,12 @@ def _visible(fs: FieldStack, idx: np.ndarray, x: np.ndarray, y: np.ndarray, px: 
 
 
 def path_blocked(fs: FieldStack, idx: np.ndarray, x: np.ndarray, y: np.ndarray, grids: np.ndarray,
-                 threshold: float, origin: np.ndarray, res: float, ahead_m: float = 3.0,
-                 descent: Descent | None = None) -> tuple[np.ndarray, np.ndarray]:
+                 threshold: float, origin: np.ndarray, res: float, ahead_m: float = 3.0
+                 ) -> tuple[np.ndarray, np.ndarray]:
     """Does an obstacle (a cell of ``grids`` (N, H, W) at or above ``threshold``; robot i's grid at
     ``origin[i]`` with cell ``res``) lie on the next ``ahead_m`` of robot idx's path (sampled every half
-    cell)? Returns (blocked, ok) (n,) bool; ok False = no reached cell near the robot (off the field).
-    ``descent``: the robots' :func:`descend` to ``ahead_m``, if the caller has it."""
-    pts, npts, ok = descend(fs, idx, x, y, ahead_m) if descent is None else descent
+    cell)? Returns (blocked, ok) (n,) bool; ok False = no reached cell near the robot (off the field)."""
+    pts, npts, ok = descend(fs, idx, x, y, ahead_m)
     n, k = pts.shape[0], pts.shape[1]
     if k < 2:
         return np.zeros(n, bool), ok

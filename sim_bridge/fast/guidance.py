@@ -41,17 +41,12 @@ from hdlrm.runtime.guidance.batched_map import BatchedOnlineMap
 from hdlrm.runtime.guidance.batched_planning import (
     FieldStack,
     WaveScratch,
-    descend,
-    descend_with_lengths,
     distance_fields,
-    join_descents,
     path_blocked,
     paths_still_valid,
     pool_occupied,
     pooled_costmaps,
-    subgoal_descent_m,
     subgoals,
-    truncate_descent,
 )
 from hdlrm.runtime.guidance.costmap import Costmap, GridGeometry, planning_costmap
 from hdlrm.runtime.guidance.online_map import OnlineMapConfig
@@ -321,12 +316,10 @@ class SimGuidance:
         why[recentred & (why == "")] = "recentred"
         forced |= first | recentred
         field_ok = self.fields.valid[idx] & ~forced
-        ahead: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
         if field_ok.any():
             sel = idx[field_ok]
-            ahead = descend_with_lengths(self.fields, sel, x[sel], y[sel], self.cfg.blocked_ahead_m)
             blocked, reach = path_blocked(self.fields, sel, x[sel], y[sel], m.logodds, m.cfg.occupied_logodds,
-                                          m.origin, m.res, self.cfg.blocked_ahead_m, descent=ahead[:3])
+                                          m.origin, m.res, self.cfg.blocked_ahead_m)
             rows = np.nonzero(field_ok)[0]
             why[rows[~reach & (why[rows] == "")]] = "off_field"
             why[rows[blocked & (why[rows] == "")]] = "blocked"
@@ -356,33 +349,10 @@ class SimGuidance:
         have = self.fields.valid[idx]
         sub = goal[idx].copy()
         if have.any():
-            hsel = idx[have]
-            s, ok = subgoals(self.fields, hsel, x[hsel], y[hsel], self.cfg.lookahead_m,
-                             descent=self._subgoal_descent(hsel, x, y, idx[field_ok], ahead, idx[take]))
+            s, ok = subgoals(self.fields, idx[have], x[idx[have]], y[idx[have]], self.cfg.lookahead_m)
             rows = np.nonzero(have)[0]
             sub[rows[ok]] = s[ok]
         self._held[idx] = sub
-
-    def _subgoal_descent(self, hsel: np.ndarray, x: np.ndarray, y: np.ndarray, checked: np.ndarray,
-                         ahead: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None,
-                         replanned: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """The sub-goals' descents for envs hsel: cut from the blocked-path test's longer ones (the same walk
-        on the same field) where the env was not replanned since, walked afresh for the others."""
-        f = self.fields
-        need = subgoal_descent_m(f, hsel, self.cfg.lookahead_m)
-        if ahead is None or len(np.unique(need)) != 1 or float(need[0]) > self.cfg.blocked_ahead_m:
-            return None
-        reuse = np.isin(hsel, checked) & ~np.isin(hsel, replanned)
-        parts = []
-        if reuse.any():
-            at = np.searchsorted(checked, hsel[reuse])  # checked = idx[field_ok], in idx's (sorted) order
-            pts, npts, ok, walked = ahead
-            parts.append((np.nonzero(reuse)[0], truncate_descent(f, hsel[reuse], pts[at], npts[at], ok[at],
-                                                                 walked[at], float(need[0]))))
-        if (~reuse).any():
-            fresh = hsel[~reuse]
-            parts.append((np.nonzero(~reuse)[0], descend(f, fresh, x[fresh], y[fresh], float(need[0]))))
-        return join_descents(parts, len(hsel))
 
     def apply(self, sim: Any, obs: dict[str, Any]) -> dict[str, Any]:
         """Sub-goals for every env after the latest step/reset; rewrites obs['goal'] and obs['state']."""

@@ -12,14 +12,11 @@ from hdlrm.runtime.guidance.batched_map import BatchedOnlineMap
 from hdlrm.runtime.guidance.batched_planning import (
     FieldStack,
     WaveScratch,
-    descend,
-    descend_with_lengths,
     distance_fields,
     path_blocked,
     paths_still_valid,
     pooled_costmaps,
     subgoals,
-    truncate_descent,
 )
 from hdlrm.runtime.guidance.costmap import planning_costmap
 from hdlrm.runtime.guidance.online_map import OnlineMap, OnlineMapConfig
@@ -301,19 +298,3 @@ def test_a_periodic_replan_is_skipped_only_when_no_cheaper_path_can_exist() -> N
     off = wall.copy()
     off[ROBOT_CELL[0] - 1: ROBOT_CELL[0] + 2, ROBOT_CELL[1] - 1: ROBOT_CELL[1] + 2] = True  # the robot's cell
     assert not still_valid(fs, ws, off)
-
-
-def test_a_descent_cut_to_a_shorter_limit_is_the_shorter_descent() -> None:
-    pls = planners()
-    fs = stack_of(pls)
-    rng = np.random.default_rng(3)
-    idx = np.arange(len(pls))
-    x = np.array([float(sc.start[0]) for sc, _ in pls]) + rng.uniform(-1, 1, len(pls))  # type: ignore[attr-defined]
-    y = np.array([float(sc.start[1]) for sc, _ in pls]) + rng.uniform(-1, 1, len(pls))  # type: ignore[attr-defined]
-    pts, npts, ok, walked = descend_with_lengths(fs, idx, x, y, 3.0)
-    for short in (0.3, 1.9, 3.0):
-        cut = truncate_descent(fs, idx, pts, npts, ok, walked, short)
-        ref = descend(fs, idx, x, y, short)
-        np.testing.assert_array_equal(cut[1], ref[1])
-        np.testing.assert_array_equal(cut[2], ref[2])
-        np.testing.assert_array_equal(cut[0][ref[2]], ref[0][ref[2]])  # rows with a path: the same points

@@ -495,10 +495,11 @@ class DiffDriveMotors(MotorDriver):
             elif self.cfg.rearm_idle_axes and self.armed and (idle := self._idle_axes()):
                 if self.last_arm_t is None or self.clock() - self.last_arm_t >= self.cfg.rearm_idle_after_s:
                     log.warning("axis %s reports IDLE while driving (rebooted?): re-arming", idle)
-                    target, decided = self.target, self._target_t
+                    target = self.target
                     self.arm()
-                    self.command(*target)
-                    self._target_t = decided  # re-sent, not decided anew: it ages as before
+                    # re-sent, not decided anew (refresh keeps _target_t): it ages as before, so a target
+                    # older than max_target_age_s goes out as zero here too
+                    self.command(*target, refresh=True)
             self._check_watchdog()
             if (not self.armed and self.hw_watchdog == "failed" and self.bus_ok and not self.estopped
                     and self.clock() >= self._next_wd_retry):

@@ -399,11 +399,12 @@ class ControlLoop:
         """A sample on the estop topic that cannot be read (it does not decode as std_msgs/Bool, or it is
         over inputs.max_estop_bytes; ``why`` says which): engage, as for a ``true`` from ``source``, and
         count it (status ``estop_unreadable``). Dropping it would mean guessing that it did not say "stop".
-        The release rules are unchanged: only an exact ``false`` from an allowed source releases."""
+        The release rules are unchanged: only an exact ``false`` from an allowed source releases.
+        Engaged first, counted after: the frames must not wait for the state lock (tick, status)."""
+        self.engage_estop(t, source, why=f"unreadable estop sample ({one_line(why, 120)})")
         with self._state_lock:
             self.estop_unreadable += 1
             self.last_estop_unreadable = one_line(why, 200)
-        self.engage_estop(t, source, why=f"unreadable estop sample ({one_line(why, 120)})")
 
     def engage_estop(self, t: float | None = None, source: str | None = None, why: str = "") -> None:
         with self._estop_lock:

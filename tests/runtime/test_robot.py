@@ -80,10 +80,16 @@ def test_check_model_fits():
         check_model_fits(slow, _meta().actions, None, "m")
 
 
-def test_shipped_policy_has_no_robot_record_and_still_fits():
+def test_shipped_policy_records_the_bundled_robot_and_fits():
     policy = OnnxPolicy(ROOT / "deploy" / "policy.onnx")
-    assert policy.meta.robot is None and '"robot"' not in policy.meta.to_json()
+    assert policy.meta.robot == RobotDescription().model_record()  # trained on the bundled robot
     check_model_fits(RobotDescription(), policy.meta.actions, policy.meta.robot, "deploy/policy.onnx")
+
+
+def test_a_model_without_a_robot_record_still_fits():
+    meta = _meta()
+    assert meta.robot is None and '"robot"' not in meta.to_json()
+    check_model_fits(RobotDescription(), meta.actions, meta.robot, "m")
 
 
 def test_robot_record_round_trips_in_the_metadata():

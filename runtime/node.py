@@ -202,7 +202,7 @@ class ZenohRuntime:
                 loop.on_scan(rcv.msg, arrival, perf_arrival=arrival)
             except Exception as e:  # noqa: BLE001 - never let one bad cycle kill the loop; stop and report
                 log.exception("control cycle failed")
-                loop.reject("scan", f"cycle error: {describe(e)}")
+                loop.reject("scan", f"cycle error: {describe(e)}", kind="cycle_error")  # as the loop's own
                 loop.stop_now(StopReason.CYCLE_ERROR)  # zero, with the reason in status; smoother from rest
 
     def _watchdog_thread(self) -> None:

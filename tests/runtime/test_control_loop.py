@@ -202,6 +202,7 @@ def test_scan_thread_survives_failing_cycles_and_stops_the_robot(tmp_path, caplo
         with caplog.at_level("ERROR", logger="hdlrm.runtime"):
             rt._scan_thread()  # returns: the subscription failed
         assert rt.loop.rejected["scan"] == 1 and seen == []
+        assert rt.loop.rejected_kinds == {"scan/cycle_error": 1}  # the kind the loop's own cycle errors get
         assert rt.loop.last_rejection == "scan: cycle error: RuntimeError: image decode exploded with a second line"
         nodes.process()
         assert nodes.axes[0].input_vel == 0.0 and nodes.axes[1].input_vel == 0.0

@@ -54,6 +54,8 @@ class ReplayMotors(MotorDriver):
 
     def __init__(self) -> None:
         self.bus_ok = True
+        #: whether the recorded cycle's command went out (a cycle that sent nothing restarts the smoother)
+        self.sends = True
         self.fault: str | None = None
         self.odom: WheelOdometry | None = None  # the recorded wheel odometry of the current cycle
         self.commands = 0
@@ -69,7 +71,7 @@ class ReplayMotors(MotorDriver):
 
     def command(self, v: float, omega: float) -> bool:
         self.commands += 1
-        return self.bus_ok
+        return self.bus_ok and self.sends
 
     def feed(self) -> None:
         pass
@@ -305,6 +307,7 @@ class Replayer:
                 else:
                     loop.on_image(data, kind, float(it))
         self.motors.bus_ok = bool(inp.get("bus_ok", True))
+        self.motors.sends = bool(d.get("sent", True))
         self.motors.fault = "axis error (recorded)" if "axis_error" in d["reasons"] else None
 
     def run(self) -> dict[str, Any]:

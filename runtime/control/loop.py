@@ -765,7 +765,7 @@ class ControlLoop:
             sent = self.motors.command(v, w)
             if not sent:  # nothing went out (axes not armed, bus down): the drive did not follow the ramp,
                 with self._state_lock:  # so the next command that goes out ramps up from rest
-                    self.smoother.stop(now)
+                    self.smoother.restart()
         latency = self.perf_clock() - t0
         with self._state_lock:
             miss = self.latency.add(latency)

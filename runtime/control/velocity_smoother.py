@@ -112,6 +112,12 @@ class VelocitySmoother:
         self.v, self.omega, self._t = 0.0, 0.0, None
         self.last_limited = False
 
+    def restart(self) -> None:
+        """Back to rest without counting a stop: the last command did not reach the drive (axes not armed,
+        bus down), so the next one must ramp up from standstill like the first after start-up."""
+        self.v, self.omega, self._t = 0.0, 0.0, None
+        self.last_limited = False
+
     def stats(self) -> dict[str, object]:
         """For status: ``enabled``, the limits, ``limited`` (last cycle), ``limited_cycles``, ``bypassed_stops``."""
         return {

@@ -25,6 +25,7 @@ def test_unsent_cycles_do_not_ramp_the_smoother(tmp_path):
         r.motors.feed()  # the read-back arrives: closed loop
         r.nodes.process()
         assert r.motors.armed
+        assert r.loop.status()["smoother"]["bypassed_stops"] == 0  # unsent commands are not stops
         res = r.step(0.1)
         assert res.sent and res.v == pytest.approx(0.1)  # one period's change from rest, not 0.4 at once
         assert r.step(0.1).v == pytest.approx(0.2)

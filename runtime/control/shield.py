@@ -301,19 +301,23 @@ class SafetyShield:
         self._v0w0 = (v0, w0)
         n_a = len(self.actions)
         ok = np.ones(n_a, bool)
-        r_near = rf[near]
-        now_clear = _NO_RETURN
+        reach_s = p.margin_m + p.robot_radius_m
         reach_s2 = -1.0
-        if r_near.size:
-            now_clear = float(r_near.min()) - p.robot_radius_m
-            rows = g.point_rows  # (sectors, 3): [-2 px, -2 py, |p|^2] of every sector's point
+        if near.any():
+            rows = g.point_rows  # (sectors, 3): [-2 px, -2 py, |p|^2 - reach_i^2] of every sector's point
             np.multiply(rf[:, None], g.neg2_unit, out=rows[:, :2])
+            # a static violation is a centre distance below the point's own reach: the robot radius + the
+            # margin, or, for a point already inside that, its present distance - 1 cm (it must not come
+            # closer; moving away is allowed). Per point, so one point already too close (or an invalid beam
+            # the loop turned into a point at range_min) does not relax the check against every other point.
+            # Folded into the last column, compared squared: |x - p|^2 - reach_i^2 < 0.
+            reach_i = np.minimum(rf - 0.01, reach_s)
+            reach2_i = np.where(reach_i > 0, reach_i * reach_i, -1.0)  # <= 0: no distance can be below it
             np.multiply(rf, rf, out=rows[:, 2])
-            # a static violation is a centre distance below the robot radius + the threshold; compared squared
-            reach_s = min(p.margin_m, now_clear - 0.01) + p.robot_radius_m
-            reach_s2 = reach_s * reach_s if reach_s > 0 else -1.0  # <= 0: no distance can be below it
+            rows[:, 2] -= reach2_i
+            reach_s2 = 0.0
         ks = self._k_static
-        self._last_near = near if reach_s2 > 0 else None
+        self._last_near = near if reach_s2 >= 0 else None
         if self._last_near is not None and ks:
             # for the admissibility check only points the first ks steps can come close to matter: the robot
             # travels at most max(|v0|, table max) * t there, so farther points cannot violate (exact cull)
@@ -323,11 +327,10 @@ class SafetyShield:
                 self._ensure_rollouts()
                 d2 = np.minimum.reduce(pts @ self._xy1[:, : ks * n_a], axis=0)
                 d2 += self._norm2[: ks * n_a]
-                ok = ~np.logical_or.reduce((d2 < reach_s2).reshape(ks, n_a), axis=0)
+                ok = ~np.logical_or.reduce((d2 < 0.0).reshape(ks, n_a), axis=0)
         mviol = None
         if n_moving:
             gap = np.abs(mz) - mrad  # (K,) each disc's centre distance minus its radius, now
-            m_now = float(gap.min()) - p.robot_radius_m
             # a disc that moves |vel| H over the horizon while the robot moves at most max(|v0|, table max) H
             # cannot come within margin_m (the largest threshold) unless this holds: the others are left out
             # (an exact cull, like the static one)
@@ -345,11 +348,12 @@ class SafetyShield:
                 mpos = mvel[:, None] * self.t
                 mpos += mz[:, None]  # (K, T)
                 dm = np.abs(traj - mpos[:, :, None])
-                dm -= mrad[:, None, None]
-                mclear = np.minimum.reduce(dm, axis=0)
-                mclear -= p.robot_radius_m
+                # each disc's own threshold: the margin, or its present clearance - 1 cm when already closer
+                thr_k = (gap if keep.all() else gap[keep]) - (p.robot_radius_m + 0.01)
+                np.minimum(thr_k, p.margin_m, out=thr_k)
+                dm -= (mrad + p.robot_radius_m + thr_k)[:, None, None]
                 # people keep coming after the robot stops: they are checked over the longer ttc_moving_min_s
-                mviol = mclear < min(p.margin_m, min(now_clear, m_now) - 0.01)
+                mviol = np.minimum.reduce(dm, axis=0) < 0.0
                 if self._k_moving:
                     ok &= ~np.logical_or.reduce(mviol[: self._k_moving], axis=0)
         self._last_rows, self._last_reach2, self._last_mviol = g.point_rows, reach_s2, mviol
@@ -377,7 +381,7 @@ class SafetyShield:
             self._ensure_rollouts()
             d2 = np.minimum.reduce(self._last_rows[self._last_near] @ self._xy1, axis=0)
             d2 += self._norm2
-            viol |= (d2 < self._last_reach2).reshape(n_t, n_a)
+            viol |= (d2 < 0.0).reshape(n_t, n_a)
         if self._last_mviol is not None:
             viol |= self._last_mviol
         return np.where(viol.any(axis=0), viol.argmax(axis=0), n_t)

@@ -182,8 +182,8 @@ def reference_static(ranges: np.ndarray, v0: float, w0: float, p: ShieldParams) 
     reach = p.robot_radius_m + p.margin_m + 0.8 * p.horizon_s + 0.05
     near = r < reach
     px, py = r[near] * np.cos(ang[near]), r[near] * np.sin(ang[near])
-    now = r[near].min() - p.robot_radius_m if near.any() else 1e3
-    thr = min(p.margin_m, now - 0.01)
+    # each point's own threshold: the margin, or its present clearance - 1 cm when it is already closer
+    thr = np.minimum(p.margin_m, r[near] - p.robot_radius_m - 0.01)
     dt = p.horizon_s / p.steps
     ok = np.ones(len(ACTIONS), bool)
     steps = np.full(len(ACTIONS), p.steps)
@@ -196,8 +196,7 @@ def reference_static(ranges: np.ndarray, v0: float, w0: float, p: ShieldParams) 
             mid = th + 0.5 * w * dt
             th += w * dt
             x, y = x + v * dt * math.cos(mid), y + v * dt * math.sin(mid)
-            clear = np.hypot(px - x, py - y).min() - p.robot_radius_m if len(px) else 1e3
-            if clear < thr:
+            if len(px) and (np.hypot(px - x, py - y) - p.robot_radius_m < thr).any():
                 steps[a] = min(steps[a], s)
                 if t < p.ttc_min_s - 1e-9:
                     ok[a] = False
@@ -223,3 +222,19 @@ def test_admissible_matches_a_plain_reference_on_random_scenes() -> None:
         checked += 1
         blocked += int((~ok).any())
     assert checked == 60 and 10 < blocked < 60  # the scenes exercise both outcomes
+
+
+def test_one_point_already_too_close_does_not_relax_the_check_against_the_others() -> None:
+    """A point inside the footprint (contact, or an invalid beam the loop turns into a point at range_min)
+    keeps its own threshold: the wall ahead still blocks driving into it. (With one threshold for all
+    points, lowered to the closest point's clearance, every action became admissible.)"""
+    sh = SafetyShield(ACTIONS, ShieldParams(track_moving=False))
+    wall = wall_ahead(0.45)
+    ok_wall, _ = sh.admissible(wall, -math.pi, INC, 0.6, 0.0)
+    assert not ok_wall.any()  # at 0.6 m/s, 0.45 m from a wall: nothing stops in time
+    side = wall.copy()
+    side[N // 4] = 0.1  # one beam at range_min, 90 degrees to the left
+    ok_side, _ = sh.admissible(side, -math.pi, INC, 0.6, 0.0)
+    fast_ahead = [i for i, (v, w) in enumerate(ACTIONS) if v >= 0.6 and w == 0.0]
+    assert fast_ahead and not ok_side[fast_ahead].any()
+    assert not ok_side.any()

@@ -21,7 +21,7 @@ def local_ray():
 
 
 def test_ray_eval_equals_single_process(tmp_path, local_ray):
-    args = ["--policy", "dwa", "--env-type", "all", "--episodes", "6", "--seed", "3", "--n-envs", "3",
+    args = ["--policy", "greedy", "--env-type", "all", "--episodes", "6", "--seed", "3", "--n-envs", "3",
             "--no-progress"]
     single, sharded = tmp_path / "single.json", tmp_path / "ray.json"
     assert eval_main([*args, "--json", str(single)]) == 0

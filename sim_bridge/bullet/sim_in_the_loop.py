@@ -286,22 +286,23 @@ def _sim_parser() -> argparse.ArgumentParser:
     p.add_argument("--sensor-hz", type=float, default=30.0)
     p.add_argument("--no-lidar-noise", action="store_true")
     p.add_argument("--guidance", default="auto", choices=["auto", "none", "map", "online"],
-                   help="sub-goals (docs/guidance.md): auto = as the runtime config's [guidance] would on a robot "
-                        "with no map server (mode off: none; map / plan: the world's true map; otherwise "
-                        "online if [guidance] online, else none); map = the true map as a static map")
+                   help="sub-goals (docs/guidance.md): auto = as the runtime config's [guidance] would with the "
+                        "simulator as the map server (mode off: none; online: the online map; otherwise the "
+                        "world's true map); map = the true map as a static map")
     return p
 
 
 def sim_guidance(choice: str, cfg: RuntimeConfig) -> str:
-    """The sim-in-the-loop guidance for ``--guidance`` (``auto`` follows the runtime config)."""
+    """The sim-in-the-loop guidance for ``--guidance`` (``auto`` follows the runtime config, with the
+    simulator publishing the world's map as a map server would: mode auto takes it, as on a robot with one)."""
     if choice != "auto":
         return choice
     mode = cfg.guidance.mode
     if mode == "off":
         return "none"
-    if mode in ("map", "plan"):  # the simulator stands in for the map server / global planner
-        return "map"
-    return "online" if cfg.guidance.online else "none"
+    if mode == "online":
+        return "online" if cfg.guidance.online else "none"
+    return "map"  # auto / map / plan: the simulator stands in for the map server / global planner
 
 
 def _average(rows: list[dict[str, Any]], label: str, seed: int) -> dict[str, Any]:

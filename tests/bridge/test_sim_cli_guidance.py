@@ -1,5 +1,5 @@
-"""`hdlrm-runtime --sim` hands the policy the guidance the runtime config asks for (a policy trained on
-sub-goals is not driven goal-direct by the demo)."""
+"""`hdlrm-runtime --sim` hands the policy the guidance the runtime config asks for, with the simulator as
+the map server (a policy trained on sub-goals is not driven goal-direct by the demo)."""
 
 from __future__ import annotations
 
@@ -17,8 +17,8 @@ from hdlrm.sim_bridge.bullet.sim_in_the_loop import run_from_runtime_cli, sim_gu
 
 
 @pytest.mark.parametrize(("mode", "online", "want"), [
-    ("auto", True, "online"), ("auto", False, "none"), ("off", True, "none"), ("map", True, "map"),
-    ("plan", False, "map"), ("online", True, "online"),
+    ("auto", True, "map"), ("auto", False, "map"), ("off", True, "none"), ("map", True, "map"),
+    ("plan", False, "map"), ("online", True, "online"), ("online", False, "none"),
 ])
 def test_auto_follows_the_runtime_config(mode, online, want):
     cfg = RuntimeConfig()
@@ -34,6 +34,6 @@ def test_sim_cli_runs_with_the_default_guidance(tmp_path, capsys):
     rc = run_from_runtime_cli(SimpleNamespace(model=str(model), config=None),
                               ["--env-type", "semi", "--episodes", "1", "--json", str(out)])
     assert rc == 0
-    assert "guidance online" in capsys.readouterr().out  # deploy defaults: mode auto, online map on
+    assert "guidance map" in capsys.readouterr().out  # deploy defaults: mode auto; the simulator serves the map
     assert json.loads(out.read_text())[0]["episodes"] == 1
     assert run_from_runtime_cli(SimpleNamespace(model=str(model), config=None), ["--guidance", "bogus"]) == 2

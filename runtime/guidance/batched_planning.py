@@ -25,11 +25,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from hdlrm.runtime.guidance.costmap import inflation_tables, squared_obstacle_distance
-from hdlrm.runtime.guidance.planner import DELTA
+from hdlrm.runtime.guidance.planner import DELTA, relax_front
 
 _OFFS = np.array([(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)], np.int64)
 _LEN = np.array([math.hypot(int(a), int(b)) for a, b in _OFFS])
-_LEN_COL = _LEN[:, None]
 _hypot = np.frompyfunc(math.hypot, 2, 1)  # math.hypot element-wise: np.hypot differs from it in the last bit
 
 
@@ -117,14 +116,7 @@ def distance_fields(blocked: np.ndarray, cost: np.ndarray, goal_cells: np.ndarra
         # operations (length x (half + half) + distance), so the same distances
         front, df = pending.compress(sel), dp.compress(sel)
         rest = pending.compress(~sel)
-        nbr = offs_col + front
-        cand = half_f.take(nbr)
-        cand += half_f.take(front)
-        cand *= _LEN_COL
-        cand += df
-        better = (cand < dist.take(nbr)).ravel()
-        nbr, cand = nbr.ravel().compress(better), cand.ravel().compress(better)
-        np.minimum.at(dist, nbr, cand)
+        nbr = relax_front(dist, half_f, offs_col, front, df)
         pending = np.concatenate((rest, nbr)) if rest.size else nbr
         k = ws.arange(pending.size)
         stamp[pending] = k

@@ -26,6 +26,25 @@ _LEN = np.array([math.hypot(a, b) for a, b in _OFFS])
 _LEN_COL = _LEN[:, None]
 
 
+def relax_front(dist: np.ndarray, half: np.ndarray, offs: np.ndarray, front: np.ndarray,
+                df: np.ndarray) -> np.ndarray:
+    """One wavefront relaxation (flat cell indices): lower ``dist`` of the 8 neighbours of ``front`` (whose
+    distances are ``df``) through edges of length x (half cost here + half cost there); returns the
+    neighbours that improved (duplicates included). ``offs`` is the (8, 1) column of neighbour offsets, so
+    the (8, front) candidates are direction-major and each broadcast runs along contiguous rows; the float
+    operations are always these, in this order, so every planner built on it gives bit-identical fields."""
+    nb = offs + front
+    cand = half.take(nb)
+    cand += half.take(front)
+    cand *= _LEN_COL
+    cand += df
+    better = (cand < dist.take(nb)).ravel()
+    nb, cand = nb.ravel().compress(better), cand.ravel().compress(better)
+    np.minimum.at(dist, nb, cand)  # duplicates resolved by the ufunc: each cell keeps its best
+    improved: np.ndarray = nb
+    return improved
+
+
 class NoPath(HdlrmError, ValueError):
     """No free path between the robot and the goal on the costmap. One-line message."""
 
@@ -134,17 +153,7 @@ class Wavefront:
             sel = dp <= lo + delta
             front, df = pending.compress(sel), dp.compress(sel)
             rest = pending.compress(~sel)
-            # (8, front) direction-major, so each broadcast runs along contiguous rows
-            nb = offs + front
-            # edge = length x (half cost here + half cost there), then + the distance: the same float
-            # operations as before in place, so the distances are bit-identical
-            cand = half.take(nb)
-            cand += half.take(front)
-            cand *= _LEN_COL
-            cand += df
-            better = (cand < dist.take(nb)).ravel()
-            nb, cand = nb.ravel().compress(better), cand.ravel().compress(better)
-            np.minimum.at(dist, nb, cand)  # duplicates resolved by the ufunc: each cell keeps its best
+            nb = relax_front(dist, half, offs, front, df)
             pending = np.concatenate((rest, nb)) if rest.size else nb
             k = arange[: pending.size]
             stamp[pending] = k

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import itertools
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import can
@@ -94,3 +96,33 @@ class FakeODrives:
         ax = self.axes[node]
         v = ax.input_vel or 0.0 if vel is None else vel
         self.bus.send(od.encode_encoder_estimates(node, od.EncoderEstimates(ax.pos_rev, v)))
+
+
+class ManualClock:
+    """A clock the test moves by hand (``clock.t += dt``), for drivers that take ``clock=``."""
+
+    def __init__(self, t: float = 100.0) -> None:
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
+@contextlib.contextmanager
+def clocked_motors(robot=None, feed_period_s: float = 0.05) -> Iterator[tuple]:
+    """DiffDriveMotors on a fresh virtual bus with two simulated ODrives (nodes 0, 1) and a manual clock,
+    no receive thread (the test calls ``nodes.process()`` / ``motors.feed()``); yields (motors, nodes, clock)."""
+    from hdlrm.runtime.config import CanConfig
+    from hdlrm.runtime.contract.robot import RobotDescription
+    from hdlrm.runtime.drivers.odrive.diff_drive import DiffDriveMotors
+
+    ch = fresh_channel()
+    clock = ManualClock()
+    nodes = FakeODrives(ch, (0, 1))
+    motors = DiffDriveMotors(robot or RobotDescription(), CanConfig(channel=ch), clock=clock, threaded_rx=False,
+                             feed_period_s=feed_period_s)
+    try:
+        yield motors, nodes, clock
+    finally:
+        motors.close()
+        nodes.close()

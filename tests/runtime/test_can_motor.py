@@ -7,7 +7,8 @@ import time
 
 import can
 import pytest
-from helpers.odrive_node import FakeODrives, fresh_channel
+from helpers.odrive_node import FakeODrives, clocked_motors, fresh_channel
+from helpers.odrive_node import ManualClock as Clock
 
 from hdlrm.runtime.config import CanConfig
 from hdlrm.runtime.contract.robot import RobotDescription, WheelMount
@@ -18,23 +19,10 @@ from hdlrm.runtime.drivers.odrive.diff_drive import LOG_FLUSH_PERIOD_S, DiffDriv
 ROBOT = RobotDescription()
 
 
-class Clock:
-    def __init__(self, t: float = 100.0):
-        self.t = t
-
-    def __call__(self) -> float:
-        return self.t
-
-
 @pytest.fixture
 def rig():
-    ch = fresh_channel()
-    clock = Clock()
-    nodes = FakeODrives(ch, (0, 1))
-    motors = DiffDriveMotors(ROBOT, CanConfig(channel=ch), clock=clock, threaded_rx=False, feed_period_s=0.05)
-    yield motors, nodes, clock
-    motors.close()
-    nodes.close()
+    with clocked_motors(ROBOT) as r:
+        yield r
 
 
 def test_kinematics():

@@ -5,32 +5,17 @@ target it is, not as a fresh decision, so a target older than max_target_age_s g
 from __future__ import annotations
 
 import pytest
-from helpers.odrive_node import FakeODrives, fresh_channel
+from helpers.odrive_node import clocked_motors
 
-from hdlrm.runtime.config import CanConfig
 from hdlrm.runtime.contract.robot import RobotDescription
 from hdlrm.runtime.drivers.odrive import cansimple as od
-from hdlrm.runtime.drivers.odrive.diff_drive import DiffDriveMotors, wheel_speeds
-
-
-class _Clock:
-    def __init__(self, t: float = 100.0):
-        self.t = t
-
-    def __call__(self) -> float:
-        return self.t
+from hdlrm.runtime.drivers.odrive.diff_drive import wheel_speeds
 
 
 @pytest.fixture
 def rig():
-    ch = fresh_channel()
-    clock = _Clock()
-    nodes = FakeODrives(ch, (0, 1))
-    motors = DiffDriveMotors(RobotDescription(), CanConfig(channel=ch), clock=clock, threaded_rx=False,
-                             feed_period_s=0.05)
-    yield motors, nodes, clock
-    motors.close()
-    nodes.close()
+    with clocked_motors(RobotDescription()) as r:
+        yield r
 
 
 def _reboot_axis0_and_feed(motors, nodes, clock, after_s: float) -> None:

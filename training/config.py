@@ -82,6 +82,11 @@ class HDLRMConfig:
     #: "mixed" = half the env slots each. Recorded in the ONNX metadata as goal_source.
     guidance: str = "none"
     guidance_lookahead_m: float = 1.5
+    #: With sub-goals, the goal distance the state input sees: "lookahead" = the distance to the sub-goal
+    #: (<= guidance_lookahead_m); "path" = that plus the path's cost-to-go from the sub-goal to the goal, so
+    #: the policy knows how far it still has to go (in the open: the goal itself). Recorded in the ONNX
+    #: metadata as subgoal_distance; the runtime and hdlrm-eval follow it.
+    guidance_subgoal_distance: str = "lookahead"
     #: Safety shield during training (issue 12; hdlrm.training.shielding, the runtime's
     #: hdlrm.runtime.control.shield with the simulated robot's radius and acceleration limits, as
     #: ``hdlrm-eval --shield on``): "off"; "act" = the agent acts through the shield (greedy: the best-Q
@@ -180,6 +185,8 @@ class HDLRMConfig:
         need(self.scan_normalisation in SCAN_NORMALISATIONS, f"scan_normalisation must be one of {SCAN_NORMALISATIONS}")
         need(self.guidance in ("none", "map", "online", "mixed"), "guidance must be none, map, online or mixed")
         need(self.guidance_lookahead_m > 0, "guidance_lookahead_m must be > 0")
+        need(self.guidance_subgoal_distance in ("lookahead", "path"),
+             f"guidance_subgoal_distance must be 'lookahead' or 'path' (got '{self.guidance_subgoal_distance}')")
         need(self.shield_training in SHIELD_TRAINING_MODES,
              f"shield_training must be one of {', '.join(SHIELD_TRAINING_MODES)} (got '{self.shield_training}')")
         need(self.image in ("", "depth", "rgbd"), f"image must be '', 'depth' or 'rgbd' (got '{self.image}')")

@@ -94,7 +94,8 @@ def make_fastsim(cfg: HDLRMConfig, n_envs: int, env_types: Sequence[str], seed: 
     # maps at 0.2 m (the planning resolution): a quarter of the rasterising and ray-casting cost of the 0.1 m
     # evaluation grids for the same sub-goals, which matters at 16 envs per gradient step
     guided: VecEnv = GuidedVecEnv(sim, cfg.guidance,
-                                  SimGuidanceConfig(lookahead_m=cfg.guidance_lookahead_m, resolution_m=0.2))
+                                  SimGuidanceConfig(lookahead_m=cfg.guidance_lookahead_m, resolution_m=0.2,
+                                                    subgoal_distance=cfg.guidance_subgoal_distance))
     return guided
 
 

@@ -174,6 +174,8 @@ def build_metadata(
         training=provenance,
         robot=trained_robot_record(cfg),
         goal_source="goal_direct" if getattr(cfg, "guidance", "none") == "none" else cfg.guidance,
+        subgoal_distance=("lookahead" if getattr(cfg, "guidance", "none") == "none"
+                          else getattr(cfg, "guidance_subgoal_distance", "lookahead")),
     )
     meta.validate()
     return meta

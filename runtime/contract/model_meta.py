@@ -100,6 +100,10 @@ class ImageSpec:
 
 #: What the state input's goal was in training (PolicyMetadata.goal_source).
 GOAL_SOURCES = ("goal_direct", "plan", "map", "online", "mixed")
+#: What the state input's goal *distance* was in training with sub-goals (PolicyMetadata.subgoal_distance):
+#: "lookahead" = the straight distance to the sub-goal point; "path" = that distance plus the path's
+#: cost-to-go from the sub-goal to the goal (hdlrm.runtime.guidance.subgoal.state_goal).
+SUBGOAL_DISTANCES = ("lookahead", "path")
 
 
 @dataclass(frozen=True)
@@ -128,6 +132,9 @@ class PolicyMetadata:
     #: (the final goal; models exported before guidance existed, the shipped policy.onnx) or sub-goals from
     #: guidance ("map", "online", "plan", "mixed": docs/guidance.md). Left out of the JSON when goal_direct.
     goal_source: str = "goal_direct"
+    #: Optional, with sub-goals: what the goal distance input meant in training (SUBGOAL_DISTANCES; the
+    #: bearing is always the sub-goal's). Left out of the JSON when "lookahead" (every model before it).
+    subgoal_distance: str = "lookahead"
 
     # --- serialisation -------------------------------------------------------------------------------
     def to_json(self) -> str:
@@ -142,6 +149,8 @@ class PolicyMetadata:
             del d["model_sha256"]
         if self.goal_source == "goal_direct":
             del d["goal_source"]
+        if self.subgoal_distance == "lookahead":
+            del d["subgoal_distance"]
         return json.dumps(d, sort_keys=True)
 
     @classmethod
@@ -175,6 +184,7 @@ class PolicyMetadata:
                 digest_version=int(d.get("digest_version", 1)),
                 model_sha256=str(d.get("model_sha256", "")),
                 goal_source=str(d.get("goal_source", "goal_direct")),
+                subgoal_distance=str(d.get("subgoal_distance", "lookahead")),
             )
         except MetadataError:
             raise
@@ -187,6 +197,9 @@ class PolicyMetadata:
         """Raise :class:`MetadataError` on any internal inconsistency."""
         if self.goal_source not in GOAL_SOURCES:
             raise MetadataError(f"metadata goal_source '{self.goal_source}' is not one of {', '.join(GOAL_SOURCES)}")
+        if self.subgoal_distance not in SUBGOAL_DISTANCES:
+            raise MetadataError(f"metadata subgoal_distance '{self.subgoal_distance}' is not one of "
+                                f"{', '.join(SUBGOAL_DISTANCES)}")
         if not self.actions:
             raise MetadataError("metadata declares no actions")
         s = self.scan

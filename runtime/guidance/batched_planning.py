@@ -639,3 +639,20 @@ def paths_still_valid(fs: FieldStack, idx: np.ndarray, x: np.ndarray, y: np.ndar
     best = np.minimum(dr[todo], least)
     out[todo] = ok & np.isfinite(now) & (now <= (1.0 + tolerance) * best + 1e-9)
     return out
+
+
+def cost_to_go(fs: FieldStack, idx: np.ndarray, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+    """Each robot idx's field value at the cell of point (px, py), in metres (cells x cost x cell size: the
+    path length to the goal as the planner weighs it, >= the length); inf outside the grid or unreached."""
+    idx = np.asarray(idx, np.int64)
+    if idx.size == 0:
+        return np.zeros(0)
+    res = fs.res[idx]
+    o = fs.origin[idx]
+    jj = np.floor((np.asarray(px, np.float64) - o[:, 0]) / res).astype(np.int64)
+    ii = np.floor((np.asarray(py, np.float64) - o[:, 1]) / res).astype(np.int64)
+    inside = (ii >= 0) & (ii < fs.shape[idx, 0]) & (jj >= 0) & (jj < fs.shape[idx, 1])
+    # padded grid: cell (i, j) is at (i + 1, j + 1), the ring (index 0) is inf
+    v = fs.dist[idx, np.where(inside, ii + 1, 0), np.where(inside, jj + 1, 0)]
+    out: np.ndarray = np.where(inside, v, np.inf) * res
+    return out

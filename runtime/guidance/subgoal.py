@@ -59,3 +59,20 @@ def lookahead(path: np.ndarray, x: float, y: float, lookahead_m: float, start: i
         if visible is None or d <= min_lookahead_m or visible((x, y), p):
             return p, k
         d = max(min_lookahead_m, d - 0.25)
+
+
+def state_goal(rx: np.ndarray | float, ry: np.ndarray | float, sx: np.ndarray | float, sy: np.ndarray | float,
+               beyond_m: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+    """The goal point to build the policy's state from for a model with ``subgoal_distance = "path"``
+    (PolicyMetadata): in the sub-goal's direction from the robot (rx, ry), at the straight distance to the
+    sub-goal (sx, sy) plus ``beyond_m``, the path's cost-to-go from the sub-goal to the goal. The policy
+    then sees the sub-goal's bearing and how far it still has to go, not a goal that is always 1.5 m away;
+    in the open (path = straight line) that is the goal itself. A robot on its sub-goal gets the sub-goal.
+    Works elementwise on arrays; non-finite ``beyond_m`` counts as 0."""
+    rx, ry, sx, sy = (np.asarray(a, np.float64) for a in (rx, ry, sx, sy))
+    b = np.asarray(beyond_m, np.float64)
+    b = np.where(np.isfinite(b) & (b > 0), b, 0.0)
+    dx, dy = sx - rx, sy - ry
+    d = np.hypot(dx, dy)
+    k = np.where(d > 1e-6, (d + b) / np.maximum(d, 1e-6), 1.0)
+    return rx + k * dx, ry + k * dy

@@ -32,7 +32,7 @@ from hdlrm.runtime.drivers.odrive.diff_drive import wheel_speeds
 from hdlrm.runtime.policies.base import load_policy
 from hdlrm.sim_bridge.bullet.bridge import BridgeSim
 from hdlrm.sim_bridge.bullet.sim_in_the_loop import run_episodes as run_loop_episodes
-from hdlrm.sim_bridge.fast.guidance import GUIDANCE_MODES, RobotView, SimGuidance, SimGuidanceConfig
+from hdlrm.sim_bridge.fast.guidance import GUIDANCE_MODES, RobotView, SimGuidance, SimGuidanceConfig, for_model
 from hdlrm.sim_bridge.fast.vec_env import episode_seed
 from hdlrm.sim_bridge.task.metrics import EpisodeRecord
 from hdlrm.sim_bridge.worlds import ENV_TYPES, WorldConfig, default_config, make_scenario
@@ -63,7 +63,7 @@ def run_pybullet(policy_spec: str, env_type: str, episodes: int, seed: int = 0, 
     bus = can.Bus(interface="virtual", channel=f"hdlrm-pb-{os.getpid()}-{next(_channels)}")
     bridge: BridgeSim | None = None
     records = []
-    guide = SimGuidance(guidance, 1, guidance_cfg)
+    guide = SimGuidance(guidance, 1, for_model(guidance_cfg, meta))
     view: RobotView | None = None
     try:
         for k in range(episodes):

@@ -22,7 +22,7 @@ from hdlrm.runtime.contract.errors import EXIT_BAD_INPUT, HdlrmError, exit_code,
 from hdlrm.runtime.control.shield import ShieldedPolicy, ShieldParams, params_from_config
 from hdlrm.runtime.policies.base import Policy, load_policy
 from hdlrm.runtime.registry import SIM_BACKENDS, load
-from hdlrm.sim_bridge.fast.guidance import GUIDANCE_MODES, SimGuidance, SimGuidanceConfig
+from hdlrm.sim_bridge.fast.guidance import GUIDANCE_MODES, SimGuidance, SimGuidanceConfig, for_model
 from hdlrm.sim_bridge.fast.vec_env import VecNavSim, episode_seed
 from hdlrm.sim_bridge.task.metrics import EpisodeRecord, format_table, min_ped_distance, summarise
 from hdlrm.sim_bridge.worlds import ENV_TYPES, Scenario, WorldConfig, default_config
@@ -54,7 +54,7 @@ def run_fast(policy: Policy, env_type: str, episodes: int, seed: int = 0, n_envs
                     world_config=None if world_config is None else {env_type: world_config})
     obs = sim.reset()
     policy.reset(n)
-    guide = SimGuidance(guidance, n, guidance_cfg)
+    guide = SimGuidance(guidance, n, for_model(guidance_cfg, m))
     first, last = episode_seed("eval", seed, 0), episode_seed("eval", seed, episodes - 1)
     records: dict[int, EpisodeRecord] = {}
     wanted = {episode_seed("eval", seed, k) for k in trace_seeds}

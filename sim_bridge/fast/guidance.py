@@ -30,17 +30,19 @@ calls cost more than the arithmetic.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
 from hdlrm.runtime.config import GuidanceConfig
+from hdlrm.runtime.contract.model_meta import SUBGOAL_DISTANCES
 from hdlrm.runtime.contract.observation import build_state
 from hdlrm.runtime.guidance.batched_map import BatchedOnlineMap
 from hdlrm.runtime.guidance.batched_planning import (
     FieldStack,
     WaveScratch,
+    cost_to_go,
     distance_fields,
     path_blocked,
     paths_still_valid,
@@ -51,6 +53,7 @@ from hdlrm.runtime.guidance.batched_planning import (
 from hdlrm.runtime.guidance.costmap import Costmap, GridGeometry, planning_costmap
 from hdlrm.runtime.guidance.online_map import OnlineMapConfig
 from hdlrm.runtime.guidance.planner import FieldPlanner, NoPath, nearest_free
+from hdlrm.runtime.guidance.subgoal import state_goal
 from hdlrm.sim_bridge.worlds.geometry import inside_boxes, point_segment_distance
 from hdlrm.sim_bridge.worlds.scenario import Scenario
 
@@ -144,12 +147,28 @@ class SimGuidanceConfig:
     #: 0 = only when the replan cannot find a cheaper path)
     keep_tolerance: float = 0.0
     online_map: OnlineMapConfig = field(default_factory=OnlineMapConfig)
+    #: what the learned policy's goal distance input is (PolicyMetadata.subgoal_distance): "lookahead" = the
+    #: distance to the sub-goal; "path" = that plus the field's cost-to-go from the sub-goal to the goal
+    #: (hdlrm.runtime.guidance.subgoal.state_goal). The planners' obs["goal"] is the sub-goal either way.
+    subgoal_distance: str = "lookahead"
+
+
+def for_model(cfg: SimGuidanceConfig | None, meta: Any) -> SimGuidanceConfig:
+    """``cfg`` (default: SimGuidanceConfig()) with the goal distance the model was trained to see (its
+    metadata's subgoal_distance; planners' metadata have none: "lookahead"). Evaluation calls this, so a
+    model is always handed the state input its training defined."""
+    base = cfg or SimGuidanceConfig()
+    want = str(getattr(meta, "subgoal_distance", "lookahead"))
+    return base if base.subgoal_distance == want else replace(base, subgoal_distance=want)
 
 
 class SimGuidance:
     def __init__(self, mode: str, n_envs: int, cfg: SimGuidanceConfig | None = None):
         if mode not in TRAINING_GUIDANCE:
             raise ValueError(f"unknown guidance '{mode}' (choose from {', '.join(TRAINING_GUIDANCE)})")
+        if cfg is not None and cfg.subgoal_distance not in SUBGOAL_DISTANCES:
+            raise ValueError(f"unknown subgoal_distance '{cfg.subgoal_distance}' (choose from "
+                             f"{', '.join(SUBGOAL_DISTANCES)})")
         self.mode = mode
         #: per env slot: "map" or "online" ("mixed" alternates), or "none"
         self.modes = [("map" if i % 2 == 0 else "online") if mode == "mixed" else mode for i in range(n_envs)]
@@ -161,6 +180,9 @@ class SimGuidance:
         self._seed = np.full(n_envs, -1, np.int64)
         self.fields = FieldStack.empty(n_envs)
         self.subgoal = np.zeros((n_envs, 2))
+        #: per env: the path's cost-to-go from its sub-goal to the goal, in metres (0 = no path / at the goal)
+        self.beyond = np.zeros(n_envs)
+        self._held_beyond = np.zeros(n_envs)
         self.no_path = 0  # steps on which an env had no path (it was given the goal itself)
         self.replans = 0
         self.kept = 0  # periodic replans skipped: the field could not change near the robot's path
@@ -212,6 +234,20 @@ class SimGuidance:
             self.no_path += int((~ok).sum())
         self.no_path += int((~have).sum())
         self.subgoal[idx] = sub
+        if self.cfg.subgoal_distance == "path":
+            self.beyond[idx] = self._beyond(idx, sub, goal[idx])
+
+    def _beyond(self, idx: np.ndarray, sub: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """Cost-to-go from each env's sub-goal (0 where the sub-goal is the goal: no path, or near the end;
+        the straight distance where the field has no value at the sub-goal's cell)."""
+        out = np.zeros(len(idx))
+        at_goal = np.all(sub == goal, axis=1)
+        live = np.nonzero(~at_goal & self.fields.valid[idx])[0]
+        if live.size:
+            c = cost_to_go(self.fields, idx[live], sub[live, 0], sub[live, 1])
+            straight = np.hypot(goal[live, 0] - sub[live, 0], goal[live, 1] - sub[live, 1])
+            out[live] = np.where(np.isfinite(c), c, straight)
+        return out
 
     # --- online ---------------------------------------------------------------------------------------
     def _new_online_episode(self, i: int, sc: Scenario) -> None:
@@ -353,6 +389,8 @@ class SimGuidance:
             rows = np.nonzero(have)[0]
             sub[rows[ok]] = s[ok]
         self._held[idx] = sub
+        if self.cfg.subgoal_distance == "path":
+            self._held_beyond[idx] = self._beyond(idx, sub, goal[idx])
 
     def apply(self, sim: Any, obs: dict[str, Any]) -> dict[str, Any]:
         """Sub-goals for every env after the latest step/reset; rewrites obs['goal'] and obs['state']."""
@@ -377,15 +415,25 @@ class SimGuidance:
             if self._clock % self.tick_steps == 0:  # the guidance thread's tick, for all envs at once
                 self._online_tick(on, sim, x, y, goal)
             self.subgoal[on] = self._held[on]
+            self.beyond[on] = self._held_beyond[on]
             self.no_path += int(np.all(self._held[on] == goal[on], axis=1).sum())
         self._clock += 1
         out = dict(obs)
         out["goal"] = self.subgoal.copy()
+        self.state_goal = self._state_goal(x, y)
         if "state" in obs:
             p, v = sim.pose, sim.vel
-            out["state"] = build_state(p[:, 0], p[:, 1], p[:, 2], self.subgoal[:, 0], self.subgoal[:, 1], v[:, 0],
-                                       v[:, 1], sim.state_spec)
+            out["state"] = build_state(p[:, 0], p[:, 1], p[:, 2], self.state_goal[:, 0], self.state_goal[:, 1],
+                                       v[:, 0], v[:, 1], sim.state_spec)
         return out
+
+    def _state_goal(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """The goal point the learned policy's state is built toward: the sub-goal, or with
+        ``subgoal_distance = "path"`` the point in its direction at its distance plus the cost-to-go."""
+        if self.cfg.subgoal_distance != "path":
+            return self.subgoal.copy()
+        gx, gy = state_goal(x, y, self.subgoal[:, 0], self.subgoal[:, 1], self.beyond)
+        return np.stack([gx, gy], axis=1)
 
 
 class RobotView:
@@ -448,11 +496,14 @@ class GuidedVecEnv:
         return self._guided(self.sim.reset(seed))
 
     def step(self, actions: np.ndarray) -> tuple[dict[str, Any], np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
-        prev_sub = self.guidance.subgoal.copy()
+        g = self.guidance
+        prev_sub, prev_beyond = g.subgoal.copy(), g.beyond.copy()
         obs, reward, term, trunc, info = self.sim.step(actions)
         done = np.asarray(info["done"])
         if done.any() and "final_obs" in info and "state" in info["final_obs"]:
             fp = np.asarray(info["final_pose"])
+            if g.cfg.subgoal_distance == "path":
+                prev_sub = np.stack(state_goal(fp[:, 0], fp[:, 1], prev_sub[:, 0], prev_sub[:, 1], prev_beyond), axis=1)
             st = build_state(fp[:, 0], fp[:, 1], fp[:, 2], prev_sub[:, 0], prev_sub[:, 1], self.sim.vel[:, 0],
                              self.sim.vel[:, 1], self.sim.state_spec)
             final_state = np.array(info["final_obs"]["state"], copy=True)

@@ -33,6 +33,7 @@ from hdlrm.runtime.contract.observation import (
     clean_ranges,
     image_to_model,
     normalise_scan,
+    policy_ranges,
 )
 from hdlrm.runtime.control.estop import is_strict_release
 from hdlrm.runtime.control.estop_authority import EstopAuthority, ReleaseResult, ReleaseVerdict
@@ -50,6 +51,7 @@ from hdlrm.runtime.control.velocity_smoother import VelocitySmoother
 from hdlrm.runtime.drivers.base import MotorDriver
 from hdlrm.runtime.guidance.frames import FrameError, FrameTree
 from hdlrm.runtime.guidance.guidance import Guidance
+from hdlrm.runtime.guidance.subgoal import state_goal
 from hdlrm.runtime.policies.base import Policy, observations
 from hdlrm.runtime.ros2 import messages as m
 
@@ -131,6 +133,9 @@ class ControlLoop:
             self.policy = self.shield
         self.wall_clock = wall_clock
         self.meta = policy.meta
+        #: the model was trained with its goal distance = sub-goal distance + the path beyond it (metadata
+        #: subgoal_distance "path"): its state is built toward subgoal.state_goal, not the sub-goal itself
+        self._path_distance = getattr(self.meta, "subgoal_distance", "lookahead") == "path"
         self.cfg = cfg
         self.motors = motors
         self.clock = clock
@@ -699,11 +704,15 @@ class ControlLoop:
                 self.goal_reached = True
                 log.info("goal (%.2f, %.2f) reached", *self.goal)
         target = goal
+        state_target = None  # what the policy's state is built toward when that is not ``target``
         if self.guidance is not None and odom is not None:
             self.guidance.observe(odom.x, odom.y, odom.yaw, scan_info[0], self.cfg.safety.lidar_yaw_rad)
             sub = self.guidance.subgoal_for(self.goal_seq, now)
             if sub is not None and goal is not None:
                 target = (sub.x, sub.y)
+                if self._path_distance:  # the model's goal distance includes the path beyond the sub-goal
+                    sgx, sgy = state_goal(odom.x, odom.y, sub.x, sub.y, sub.beyond_m)
+                    state_target = (float(sgx), float(sgy))
                 self.policy_target = sub.source
             else:
                 self.policy_target = "goal"
@@ -719,12 +728,12 @@ class ControlLoop:
 
         action, v_pol, w_pol = -1, 0.0, 0.0
         if not reasons and odom is not None and target is not None:
-            st = build_state(odom.x, odom.y, odom.yaw, *target, odom.v, odom.omega, self.meta.state)
+            st = build_state(odom.x, odom.y, odom.yaw, *(state_target or target), odom.v, odom.omega,
+                             self.meta.state)
             scan, cleaned = scan_info
             # raw ranges for policies that read them (planners, the shield): an invalid beam (NaN) becomes
             # range_min, an obstacle as close as the sensor sees, never free space
-            raw = cleaned if not self.invalid_beams else np.where(
-                np.isnan(cleaned), np.float32(max(float(scan.range_min), 0.0)), cleaned)
+            raw = policy_ranges(cleaned, float(scan.range_min))
             obs = observations(
                 stack, st, image, raw, scan.angle_min + self.cfg.safety.lidar_yaw_rad, scan.angle_increment,
                 max(float(scan.range_min), 0.0), float(scan.range_max), (odom.x, odom.y, odom.yaw),

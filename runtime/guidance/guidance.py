@@ -33,7 +33,7 @@ from hdlrm.runtime.guidance.costmap import OCCUPIED_THRESHOLD, Costmap, CostmapB
 from hdlrm.runtime.guidance.frames import FrameError, FrameTree, Pose2D
 from hdlrm.runtime.guidance.online_map import OnlineMap, OnlineMapConfig
 from hdlrm.runtime.guidance.planner import FieldPlanner, NoPath, segment_free
-from hdlrm.runtime.guidance.subgoal import lookahead
+from hdlrm.runtime.guidance.subgoal import lookahead, remaining_length
 from hdlrm.runtime.ros2 import messages as m
 
 SOURCES = ("plan", "map", "online", "none")
@@ -50,6 +50,9 @@ class SubGoal:
     source: str
     t: float  # clock time it was computed
     goal_seq: int
+    #: the path's length (for a planner's field: its cost-to-go, >= the length) from the sub-goal to the
+    #: goal, metres; what a model with ``subgoal_distance = "path"`` adds to its goal distance (subgoal.state_goal)
+    beyond_m: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -250,14 +253,15 @@ class Guidance:
         if math.hypot(path[-1, 0] - gx, path[-1, 1] - gy) > PLAN_GOAL_MATCH_M:
             raise ValueError("plan does not end at the goal")
         rx, ry = to_frame.apply(odom[0], odom[1])
-        (sx, sy), _ = lookahead(path, rx, ry, self.cfg.lookahead_m)
+        (sx, sy), k = lookahead(path, rx, ry, self.cfg.lookahead_m)
+        beyond = remaining_length(path, sx, sy, k)
         if self._planner_key != ("plan", seq):
             self._planner_key = ("plan", seq)
             self._planner = None
             self._set_path(self.frames.map_frame if self.frames.frame_kind(msg.header.frame_id) == "map"
                            else self.frames.odom_frame, path)
         ox, oy = to_frame.inverse().apply(sx, sy)
-        return SubGoal(ox, oy, "plan", now, goal.seq)
+        return SubGoal(ox, oy, "plan", now, goal.seq, beyond)
 
     def _goal_in(self, goal: _Goal, frame_id: str, now: float) -> tuple[float, float]:
         """The goal in the frame ``frame_id`` (odom or map)."""
@@ -301,8 +305,11 @@ class Guidance:
             self._set_path(self.frames.map_frame if self.frames.frame_kind(frame_id) == "map"
                            else self.frames.odom_frame, pl.path_from(rx, ry))
         sx, sy = pl.subgoal(rx, ry, self.cfg.lookahead_m)
+        beyond = pl.cost_to_go(sx, sy) if (sx, sy) != pl.goal else 0.0
+        if not math.isfinite(beyond):  # the sub-goal's cell has no field value: the straight distance
+            beyond = math.hypot(pl.goal[0] - sx, pl.goal[1] - sy)
         ox, oy = to_frame.inverse().apply(sx, sy)
-        return SubGoal(ox, oy, src, now, goal.seq)
+        return SubGoal(ox, oy, src, now, goal.seq, beyond)
 
     def _blocked_ahead(self, pl: FieldPlanner, x: float, y: float) -> bool:
         """Online map only: has the map seen an obstacle on the next ``blocked_ahead_m`` of the current path?"""

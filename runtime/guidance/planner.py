@@ -431,6 +431,14 @@ class FieldPlanner:
     def visible(self, a: tuple[float, float], b: tuple[float, float]) -> bool:
         return segment_free(self._vis, self.costmap, a, b)
 
+    def cost_to_go(self, x: float, y: float) -> float:
+        """The field's value at the cell of (x, y) in metres (cells x cost x cell size: the path length to the
+        goal as the planner weighs it, >= the length); inf outside the grid or where the wave has not been.
+        batched_planning.cost_to_go computes the same for many robots."""
+        g = self.costmap.geometry
+        i, j = g.cell_of(x, y)
+        return self.field.value(i, j) * g.resolution
+
     def subgoal(self, x: float, y: float, lookahead_m: float) -> tuple[float, float]:
         """The point ``lookahead_m`` along the path from (x, y), pulled back until it is in line of sight."""
         path = self.path_from(x, y, lookahead_m + 2 * self.costmap.geometry.resolution)

@@ -61,6 +61,15 @@ def lookahead(path: np.ndarray, x: float, y: float, lookahead_m: float, start: i
         d = max(min_lookahead_m, d - 0.25)
 
 
+def remaining_length(path: np.ndarray, x: float, y: float, start: int = 0) -> float:
+    """Length of ``path`` from the path point nearest to (x, y) (searched from segment ``start``) to its end."""
+    if len(path) < 2:
+        return 0.0
+    k, along = project(path, x, y, start)
+    seg = np.hypot(np.diff(path[k:, 0]), np.diff(path[k:, 1]))
+    return float(max(0.0, seg.sum() - along))
+
+
 def state_goal(rx: np.ndarray | float, ry: np.ndarray | float, sx: np.ndarray | float, sy: np.ndarray | float,
                beyond_m: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
     """The goal point to build the policy's state from for a model with ``subgoal_distance = "path"``

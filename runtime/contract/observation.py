@@ -36,6 +36,17 @@ def clean_ranges(ranges: np.ndarray, range_min: float, range_max: float) -> tupl
     return out, int(r.size - np.count_nonzero(keep))
 
 
+def policy_ranges(cleaned: np.ndarray, range_min: float) -> np.ndarray:
+    """The ranges handed to policies that read the beams themselves (planners, the safety shield), from
+    :func:`clean_ranges`'s output: every invalid beam (NaN) becomes ``max(range_min, 0)``, an obstacle as
+    close as the sensor sees, never free space; ``+inf`` (no return) stays. The runtime loop and the
+    pybullet evaluation both call this, so a shield sees the same numbers in both."""
+    invalid = np.isnan(cleaned)
+    if not invalid.any():
+        return cleaned
+    return np.where(invalid, np.float32(max(float(range_min), 0.0)), cleaned)
+
+
 class ScanBinner:
     """Resamples a scan with any beam count / angular layout onto the model's bins by angle.
 

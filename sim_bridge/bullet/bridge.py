@@ -44,6 +44,7 @@ from hdlrm.sim_bridge.devices.odrive_sim import OdriveSimConfig, SimulatedOdrive
 from hdlrm.sim_bridge.fast.vec_env import NEAR_CONTACT_M
 from hdlrm.sim_bridge.task.metrics import EpisodeRecord
 from hdlrm.sim_bridge.worlds import Scenario, static_clearance
+from hdlrm.sim_bridge.worlds.config import LidarSpec
 
 ODOM_FRAME = "odom"
 BASE_FRAME = "base_link"
@@ -250,16 +251,21 @@ def _header(t: float, frame_id: str) -> Header:
     return Header(Time.from_sec(t), frame_id)
 
 
+def driver_ranges(ranges: np.ndarray, lid: LidarSpec) -> np.ndarray:
+    """The ranges a REP 117 LiDAR driver would publish for a simulated scan: a reading that noise pushed
+    past range_max is 'no return' (+inf), one below range_min 'too close' (-inf) -- never an out-of-limits
+    value, which the runtime counts as invalid (and treats as blocked in the direction of travel)."""
+    r = np.asarray(ranges, dtype=np.float32)
+    with np.errstate(invalid="ignore"):
+        r = np.where(r > lid.range_max, np.float32(np.inf), r)
+        return np.where(r < lid.range_min, np.float32(-np.inf), r)
+
+
 def scan_message(frame: SensorFrame, sc: Scenario, sensor_period: float) -> LaserScan:
-    """The LaserScan a REP 117 driver would publish: a reading that noise pushed past range_max is 'no
-    return' (+inf), one below range_min 'too close' (-inf) -- never an out-of-limits value, which the
-    runtime counts as invalid (and treats as blocked in the direction of travel)."""
+    """The LaserScan a REP 117 driver would publish (:func:`driver_ranges`)."""
     lid = sc.lidar
     n = len(frame.ranges)
-    ranges = np.asarray(frame.ranges, dtype=np.float32)
-    with np.errstate(invalid="ignore"):
-        ranges = np.where(ranges > lid.range_max, np.float32(np.inf), ranges)
-        ranges = np.where(ranges < lid.range_min, np.float32(-np.inf), ranges)
+    ranges = driver_ranges(frame.ranges, lid)
     return LaserScan(
         header=_header(frame.t, LIDAR_FRAME),
         angle_min=lid.angle_min,

@@ -2,8 +2,9 @@
 
 * ``pybullet``: any policy (DWA, APF, greedy or ONNX) acts on the bridge's own observations every control
   period -- LaserScan ranges and odometry from pybullet, the model inputs built with
-  :mod:`hdlrm.runtime.contract.observation` as in the fast simulator -- and its (v, omega) goes straight to the
-  simulated ODrives (runtime kinematics, no bus). Isolates what physics changes.
+  :mod:`hdlrm.runtime.contract.observation` as in the fast simulator, the beams planners and the shield read
+  cleaned exactly as the runtime loop cleans the driver's LaserScan (``policy_ranges``) -- and its (v, omega)
+  goes straight to the simulated ODrives (runtime kinematics, no bus). Isolates what physics changes.
 * ``loop``: the full runtime path of :mod:`hdlrm.sim_bridge.bullet.sim_in_the_loop` (CDR messages, ControlLoop
   with its safety filter, DiffDriveMotors, CANSimple frames, simulated ODrives). Any registered policy: the
   runtime loop drives a :class:`~hdlrm.runtime.policies.base.Policy`, learned or rule-based.
@@ -26,11 +27,19 @@ import numpy as np
 
 from hdlrm.runtime.config import RuntimeConfig
 from hdlrm.runtime.contract.errors import SimError
-from hdlrm.runtime.contract.observation import ScanBinner, ScanHistory, build_state, image_to_model, scan_to_model
+from hdlrm.runtime.contract.observation import (
+    ScanBinner,
+    ScanHistory,
+    build_state,
+    clean_ranges,
+    image_to_model,
+    policy_ranges,
+    scan_to_model,
+)
 from hdlrm.runtime.control.shield import OBS_TIME, ShieldedPolicy, ShieldParams
 from hdlrm.runtime.drivers.odrive.diff_drive import wheel_speeds
 from hdlrm.runtime.policies.base import load_policy
-from hdlrm.sim_bridge.bullet.bridge import BridgeSim
+from hdlrm.sim_bridge.bullet.bridge import BridgeSim, driver_ranges
 from hdlrm.sim_bridge.bullet.sim_in_the_loop import run_episodes as run_loop_episodes
 from hdlrm.sim_bridge.fast.guidance import GUIDANCE_MODES, RobotView, SimGuidance, SimGuidanceConfig, for_model
 from hdlrm.sim_bridge.fast.vec_env import episode_seed
@@ -97,11 +106,14 @@ def run_pybullet(policy_spec: str, env_type: str, episodes: int, seed: int = 0, 
                 }
                 if image is not None and depth is not None:
                     obs["image"] = image_to_model(depth, rgb, image)[None]
+                # the beams planners and the shield read: what the runtime loop hands them for the LaserScan
+                # a driver publishes (too close = -inf -> range_min, invalid -> range_min; never raw ranges)
+                cleaned, _ = clean_ranges(driver_ranges(frame.ranges, lid), lid.range_min, lid.range_max)
                 raw = {
-                    "ranges": frame.ranges[None].astype(np.float32), "pose": np.array([[st.x, st.y, st.yaw]]),
+                    "ranges": policy_ranges(cleaned, lid.range_min)[None], "pose": np.array([[st.x, st.y, st.yaw]]),
                     "velocity": np.array([[st.v, st.omega]]), "goal": np.array([sc.goal], dtype=np.float64),
                     "angle_min": np.float64(lid.angle_min), "angle_increment": np.float64(lid.angle_increment),
-                    "range_min": np.float64(lid.range_min), "range_max": np.float64(lid.range_max),
+                    "range_min": np.float64(max(lid.range_min, 0.0)), "range_max": np.float64(lid.range_max),
                     OBS_TIME: float(bridge.episode_t),
                 }
                 view.observe(st.x, st.y, st.yaw, st.v, st.omega, frame.ranges)

@@ -42,7 +42,7 @@ over the horizon, and the fallback's whole-horizon ranking (``steps_clear``) is 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from typing import Any, Protocol
 
@@ -55,6 +55,13 @@ from hdlrm.runtime.policies.base import Action
 FALLBACKS = ("least_bad", "brake_turn")
 
 _NO_RETURN = 1.0e3  # m: where a sector without a return is put (beyond every reach)
+
+#: s: obstacle tracks older than this are dropped. The tracker matches each cycle's segments to the previous
+#: cycle's only; when the previous cycle is more than this before the current one (the loop skipped the
+#: shield during a stop, stale inputs, no goal), its tracks and velocities are forgotten and every segment
+#: starts as a new track, so a long stop never leaves a stale velocity (5 control periods at 10 Hz; a person
+#: at 1.3 m/s leaves the 0.35 m gate within 0.3 s anyway).
+TRACK_MAX_AGE_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -221,7 +228,7 @@ class SafetyShield:
         rot = complex(math.cos(pose[2]), math.sin(pose[2]))
         cur = (kz * rot + complex(pose[0], pose[1])).tolist()  # centroids in the odometry frame
         prev, dt = self._prev_c, t - self._prev_t
-        if not prev or not cur or dt <= 1e-3:
+        if not prev or not cur or dt <= 1e-3 or dt > TRACK_MAX_AGE_S:  # nothing recent to match: new tracks
             self._prev_c, self._prev_v, self._prev_t = cur, [0j] * len(cur), t
             return self._none_c, self._none_c, self._none_r, self._no_mask
         # a handful of candidates (2-6 in the benchmark's worlds): plain Python beats ~25 numpy calls here
@@ -443,8 +450,10 @@ class VecShield:
     fast-sim and pybullet evaluation) and shielded training (hdlrm.training.shielding) both go through it.
 
     Reads ``ranges`` (N, beams), ``angle_min``, ``angle_increment``, ``pose`` (N, 3), ``velocity`` (N, 2) and
-    ``t`` if given (else the calls count control periods). A robot whose pose jumps by more than
-    ``reset_jump_m`` between two calls (a new episode, an odometry reset) starts with an empty track.
+    ``t`` if given (else the calls count control periods). A robot whose episode changed must be passed to
+    :meth:`reset_tracks` (the evaluation and training loops do, per env); a robot whose pose jumps by more
+    than ``reset_jump_m`` between two calls (an odometry reset, a caller that does not) also starts with an
+    empty track, and tracks older than :data:`TRACK_MAX_AGE_S` are dropped.
     """
 
     def __init__(self, actions: np.ndarray | list[tuple[float, float]], params: ShieldParams | None = None,
@@ -461,10 +470,17 @@ class VecShield:
         self._last_xy = np.full((n_robots, 2), np.nan)
         self._calls = 0
 
-    def reset_tracks(self, rows: np.ndarray | None = None) -> None:
-        """Forget the obstacle tracks of every robot, or of the robots where ``rows`` (N,) is True."""
-        for i in range(len(self.shields)) if rows is None else np.flatnonzero(rows):
-            self.shields[i].reset()
+    def reset_tracks(self, rows: np.ndarray | Sequence[int] | None = None) -> None:
+        """Forget the obstacle tracks of every robot, or of some: ``rows`` is an (N,) bool mask or robot
+        indices. Call it for every robot whose episode (goal, world) changed: the pose-jump rule alone misses
+        a new episode that starts near the last one's end."""
+        if rows is None:
+            sel: Sequence[int] | np.ndarray = range(len(self.shields))
+        else:
+            r = np.asarray(rows)
+            sel = np.flatnonzero(r) if r.dtype == bool else r.reshape(-1).astype(np.int64)
+        for i in sel:
+            self.shields[int(i)].reset()
 
     def admissible(self, obs: Mapping[str, Any]) -> np.ndarray:
         """(N, A) admissible masks for one batch of raw observations: one shield cycle per robot."""
@@ -519,9 +535,9 @@ class ShieldedPolicy:
     Implements the :class:`hdlrm.runtime.policies.base.Policy` interface, so the runtime loop, the fast
     simulator and the pybullet bridge all apply exactly this code. Reads the observations ``scan``,
     ``state`` (``image``) for the Q-values and ``ranges``, ``angle_min``, ``angle_increment``, ``pose``,
-    ``velocity`` (and ``t`` if given) for the shield. A robot whose pose jumps by more than
-    ``reset_jump_m`` between two calls (a new episode in a vectorised simulator, an odometry reset) starts
-    with an empty obstacle track.
+    ``velocity`` (and ``t`` if given) for the shield. :meth:`reset_tracks` starts robots (all, or the envs
+    whose episode changed) with no obstacle tracks; so does a pose jump of more than ``reset_jump_m``
+    between two calls (an odometry reset), and tracks older than :data:`TRACK_MAX_AGE_S` are dropped.
     """
 
     def __init__(self, policy: QPolicy, params: ShieldParams | None = None, reset_jump_m: float = 0.5):
@@ -564,9 +580,10 @@ class ShieldedPolicy:
             self.inner.reset(n_envs)
         self.vec = VecShield(self.actions, self.params, n_envs, self.period_s, self.reset_jump_m)
 
-    def reset_tracks(self) -> None:
-        """Forget every robot's obstacle tracks (a new goal / episode)."""
-        self.vec.reset_tracks()
+    def reset_tracks(self, rows: np.ndarray | Sequence[int] | None = None) -> None:
+        """Forget the obstacle tracks of every robot (a new goal / episode), or of ``rows`` (an (N,) bool mask
+        or indices: the envs of a vectorised simulator whose episode changed)."""
+        self.vec.reset_tracks(rows)
 
     def act(self, obs: Mapping[str, Any]) -> Action:
         q = np.asarray(self.inner.q_values(obs["scan"], obs["state"], obs.get("image")), dtype=np.float64)
@@ -594,5 +611,5 @@ def params_from_config(cfg: Any) -> ShieldParams:
     return ShieldParams(**{f.name: getattr(cfg, f.name) for f in fields(ShieldParams)})
 
 
-__all__ = ["OBS_TIME", "SafetyShield", "ShieldDecision", "ShieldParams", "ShieldedPolicy", "VecShield",
-           "params_from_config"]
+__all__ = ["OBS_TIME", "TRACK_MAX_AGE_S", "SafetyShield", "ShieldDecision", "ShieldParams", "ShieldedPolicy",
+           "VecShield", "params_from_config"]

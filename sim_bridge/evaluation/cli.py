@@ -73,6 +73,7 @@ def run_fast(policy: Policy, env_type: str, episodes: int, seed: int = 0, n_envs
         v, w = act.v, act.omega
         prev_seed = sim.ep_seed.copy()
         obs, _, _, _, info = sim.step_velocity(v, w)
+        episode_changed(policy, sim.ep_seed != prev_seed)
         ep = info["episode"]
         for i in range(n):
             s = int(prev_seed[i])
@@ -92,6 +93,15 @@ def run_fast(policy: Policy, env_type: str, episodes: int, seed: int = 0, n_envs
             start_trace(i)
     out = {s: {"scenario": t["scenario"], "xy": np.array(t["xy"]), "peds": t["peds"]} for s, t in traces.items()}
     return [records[s] for s in sorted(records)], out
+
+
+def episode_changed(policy: Policy, rows: np.ndarray) -> None:
+    """Tell a policy with per-env memory which envs of a vectorised simulator started a new episode
+    (``rows`` (N,) bool): a shielded policy forgets their obstacle tracks (ShieldedPolicy.reset_tracks), so
+    an episode that starts near where the last one ended does not inherit its moving obstacles."""
+    hook = getattr(policy, "reset_tracks", None)
+    if callable(hook) and rows.any():
+        hook(rows)
 
 
 #: ``hdlrm.sim_backends`` entry names of the evaluation backends other than the built-in fast one

@@ -261,7 +261,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         policy = make_eval_policy(args.policy, types[0], args.shield == "on")
         world_cfgs = {t: world_overrides(t, args.humans, args.awareness, args.ped_model) for t in types}
         shield = shield_params(robot) if args.shield == "on" else None
-    except Exception as e:  # noqa: BLE001 - unknown policy name, unusable model: one line, exit 2
+        gcfg = SimGuidanceConfig(lookahead_m=args.lookahead)  # ConfigError for a --lookahead out of range
+    except Exception as e:  # noqa: BLE001 - unknown policy name, unusable model, bad value: one line, exit 2
         print(f"hdlrm-eval: {one_line(e)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     label = policy.name if args.policy.endswith(".onnx") else args.policy
@@ -270,7 +271,6 @@ def main(argv: Sequence[str] | None = None) -> int:
                                                    ("ped", args.ped_model)) if v is not None)
     if args.guidance != "none":
         label = f"{label}+{args.guidance}"
-    gcfg = SimGuidanceConfig(lookahead_m=args.lookahead)
     rows: list[dict[str, Any]] = []
     extra: dict[str, dict[str, Any]] = {}
     traces: dict[str, Traces] = {label: {}}

@@ -30,12 +30,15 @@ calls cost more than the arithmetic.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+import numbers
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
 
 from hdlrm.runtime.config import GuidanceConfig
+from hdlrm.runtime.contract.config_loader import check_ranges, field_range, ranged
+from hdlrm.runtime.contract.errors import ConfigError
 from hdlrm.runtime.contract.model_meta import SUBGOAL_DISTANCES
 from hdlrm.runtime.contract.observation import build_state
 from hdlrm.runtime.guidance.batched_map import BatchedOnlineMap
@@ -119,38 +122,71 @@ def true_occupancy(sc: Scenario, resolution_m: float = 0.1, margin_m: float = 0.
 #: The runtime's guidance defaults ([guidance] in deploy/runtime.toml): the one place the simulator's
 #: look-ahead, planner and online-guidance timing come from.
 _RUNTIME = GuidanceConfig()
+_RUNTIME_FIELDS = {f.name: f for f in fields(GuidanceConfig)}
+
+
+def _like_runtime(name: str, default: float | None = None) -> Any:
+    """A field with the range of the runtime's [guidance] ``name`` (GuidanceConfig) and its default (or
+    ``default``)."""
+    lo_hi = field_range(_RUNTIME_FIELDS[name])
+    assert lo_hi is not None, name
+    return ranged(getattr(_RUNTIME, name) if default is None else default, *lo_hi)
 
 
 @dataclass
 class SimGuidanceConfig:
-    lookahead_m: float = _RUNTIME.lookahead_m
-    robot_radius_m: float = _RUNTIME.robot_radius_m
-    inflation_m: float = _RUNTIME.inflation_m
-    plan_resolution_m: float = _RUNTIME.plan_resolution_m
+    """The simulator's guidance settings. Every number is checked on construction (ConfigError, a
+    ValueError, naming the field and its range): the fields the runtime has too take the runtime's
+    [guidance] default and range (GuidanceConfig), the simulator's own ones the ranges below."""
+
+    lookahead_m: float = _like_runtime("lookahead_m")
+    robot_radius_m: float = _like_runtime("robot_radius_m")
+    inflation_m: float = _like_runtime("inflation_m")
+    plan_resolution_m: float = _like_runtime("plan_resolution_m")
     #: online: replan when a seen obstacle lies on this much of the path ahead, and compute the field this
     #: much path beyond the robot (the runtime engine's rules, GuidanceConfig.blocked_ahead_m / plan_margin_m)
-    blocked_ahead_m: float = _RUNTIME.blocked_ahead_m
-    plan_margin_m: float = _RUNTIME.plan_margin_m
-    resolution_m: float = _RUNTIME.online_resolution_m  # the true map's and the online map's cell size
+    blocked_ahead_m: float = _like_runtime("blocked_ahead_m")
+    plan_margin_m: float = _like_runtime("plan_margin_m")
+    #: the true map's and the online map's cell size (the runtime's online_resolution_m)
+    resolution_m: float = _like_runtime("online_resolution_m")
     #: online: the guidance tick rate (mapping, replanning checks, the sub-goal) and the replanning period,
     #: in sim time, as the runtime's guidance thread
-    rate_hz: float = _RUNTIME.rate_hz
-    replan_period_s: float = _RUNTIME.replan_period_s
+    rate_hz: float = _like_runtime("rate_hz")
+    replan_period_s: float = _like_runtime("replan_period_s")
     #: online map side. Smaller than the runtime's 40 m (the worlds are < 15 m across; a map centred on the
-    #: start covers them, and the planner searches the unknown space around them too)
-    online_size_m: float = 24.0
+    #: start covers them, and the planner searches the unknown space around them too); the runtime's range
+    online_size_m: float = _like_runtime("online_size_m", 24.0)
     #: online: at most this many periodic replans per vector step over all envs (forced ones always run:
-    #: first plan, re-centred map, off the field, path blocked); the rest wait for the next period
-    max_replans_per_step: int = 64
+    #: first plan, re-centred map, off the field, path blocked); the rest wait for the next period (0 = only
+    #: forced replans)
+    max_replans_per_step: int = ranged(64, 0, None)
     #: online: a periodic replan is skipped when the env's current path, costed on the costmap now, is within
     #: 1 + this of a lower bound of every path a fresh plan could find (batched_planning.paths_still_valid;
     #: 0 = only when the replan cannot find a cheaper path)
-    keep_tolerance: float = 0.0
+    keep_tolerance: float = ranged(0.0, 0.0, None)
     online_map: OnlineMapConfig = field(default_factory=OnlineMapConfig)
     #: what the learned policy's goal distance input is (PolicyMetadata.subgoal_distance): "lookahead" = the
     #: distance to the sub-goal; "path" = that plus the field's cost-to-go from the sub-goal to the goal
     #: (hdlrm.runtime.guidance.subgoal.state_goal). The planners' obs["goal"] is the sub-goal either way.
     subgoal_distance: str = "lookahead"
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if field_range(f) is None:
+                continue
+            integer = isinstance(f.default, int)
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral if integer else numbers.Real):
+                kind = "an integer" if integer else "a number"
+                raise ConfigError(f"SimGuidanceConfig.{f.name} = {value!r} is not {kind}")
+            if not math.isfinite(value):
+                raise ConfigError(f"SimGuidanceConfig.{f.name} = {value!r} is not finite")
+        check_ranges(self, "SimGuidanceConfig", recurse=False)
+        if self.subgoal_distance not in SUBGOAL_DISTANCES:
+            raise ConfigError(f"SimGuidanceConfig.subgoal_distance = {self.subgoal_distance!r} is not one of "
+                              f"{', '.join(SUBGOAL_DISTANCES)}")
+        if not isinstance(self.online_map, OnlineMapConfig):
+            raise ConfigError(f"SimGuidanceConfig.online_map = {self.online_map!r} is not an OnlineMapConfig")
 
 
 def for_model(cfg: SimGuidanceConfig | None, meta: Any) -> SimGuidanceConfig:

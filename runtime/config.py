@@ -164,8 +164,10 @@ class ControlConfig:
     #: does not match it.
     cmd_vel_type: CmdVelType = "twist_stamped"
     #: Most Set_Input_Vel commands per axis per second from control cycles (0 = the control rate,
-    #: 1 / control period); faster scans update the target, sent at the next slot. Stops and watchdog
-    #: feeds are never delayed.
+    #: 1 / control period); faster scans update the target, sent at the next slot. Never delayed: watchdog
+    #: feeds, stops, linear stops (v = 0 after a command with v != 0: the collision guard) and brakes (no
+    #: wheel faster or reversed than last sent, one slower; a brake takes the next slot early, so only a
+    #: second one within a slot waits). Bounds bus traffic; acceleration is the [smoother]'s.
     max_command_rate_hz: float = _ranged(0.0, 0.0, 1000.0)
 
 

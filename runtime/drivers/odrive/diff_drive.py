@@ -11,7 +11,14 @@
   latches zero velocity (estop_mode "zero"). Both latches are checked under the send lock right before every
   Set_Input_Vel, so a control cycle that finishes after an estop can never send a velocity after it.
 * Rate limit: cycle-driven Set_Input_Vel at most once per ``min_command_interval_s`` (the control period);
-  a faster command updates the target, sent at the next slot by ``feed()``. Stops and feeds are not delayed.
+  a faster command updates the target, sent at the next slot by ``feed()``. It bounds bus traffic under a
+  scan flood (acceleration is the velocity smoother's business), so it never holds back a command that
+  slows the robot down, judged per wheel against the setpoints last sent (:meth:`DiffDriveMotors._jumps_slot`):
+  a stop (both wheels zero) or a linear stop (v = 0, the collision guard turning in place, where the last
+  command sent had v != 0) always goes at once; a brake (no wheel faster, none reversed, at least one slower)
+  goes at once and takes the next slot early, so only a second brake inside one slot (cycles faster than
+  twice the command rate) waits for it. Same speed, faster or reversed waits for its slot. Watchdog feeds
+  (re-sends of the setpoint) are not delayed and take no slot.
 * Stale targets: a non-zero target set longer than ``max_target_age_s`` ago (the loop's stale period) goes
   out as zero, from every path (feed, deferred slot). A thread stopped in the middle of a send (SIGSTOP, a
   long GC pause) therefore cannot put a velocity decided before the pause on the bus after it.
@@ -81,6 +88,11 @@ def wheel_speeds(v: float, omega: float, drive: RobotDescription) -> tuple[float
         s = drive.max_motor_rev_s / peak
         left, right = left * s, right * s
     return drive.left.sign * left, drive.right.sign * right
+
+
+def _eases(new: float, sent: float) -> bool:
+    """A wheel setpoint that is no faster than the one sent and not reversed (toward zero, or the same)."""
+    return abs(new) <= abs(sent) and new * sent >= 0.0
 
 
 def body_velocity(left_motor_rev_s: float, right_motor_rev_s: float, drive: RobotDescription) -> tuple[float, float]:
@@ -192,6 +204,7 @@ class DiffDriveMotors(MotorDriver):
         self._next_slot = -math.inf
         self._pending = False
         self.sent_rev_s = (0.0, 0.0)
+        self.sent_v = 0.0  # body v of the setpoints last sent (0 when the driver zeroed them)
         self.commands_deferred = 0
         self.nonfinite_commands = 0
         #: How often feed() is called (the watchdog thread's period). The refresh is due this much before
@@ -269,6 +282,7 @@ class DiffDriveMotors(MotorDriver):
                 self._rearm_pending = False
                 self.target, self.target_rev_s = (0.0, 0.0), (0.0, 0.0)
                 self.sent_rev_s = (0.0, 0.0)
+                self.sent_v = 0.0
                 self._pending = False
                 self.last_send_t = self.last_arm_t = self.clock()
                 if self.wd_endpoints is not None:
@@ -426,7 +440,8 @@ class DiffDriveMotors(MotorDriver):
 
     def command(self, v: float, omega: float, *, refresh: bool = False) -> bool:
         """Set the body velocity as Set_Input_Vel to both axes: now, or (within ``min_command_interval_s``
-        of the previous cycle command) at the next slot; stops and ``refresh`` go out at once. False if
+        of the previous cycle command) at the next slot; stops, brakes (:meth:`_jumps_slot`) and ``refresh``
+        go out at once. False if
         nothing could be sent. A latched estop (``estop()``: disarmed; ``hold()``: zero) always wins."""
         with self._lock:
             self._take_rx_error()
@@ -442,20 +457,41 @@ class DiffDriveMotors(MotorDriver):
                 self._target_t = now
             if not self.armed or self.estopped:
                 return False
-            stopping = left == 0.0 and right == 0.0 and self.sent_rev_s != (0.0, 0.0)
             interval = self.min_command_interval_s
-            if not (refresh or stopping) and interval > 0 and now < self._next_slot - RATE_SLOT_TOLERANCE * interval:
+            opens = self._next_slot - RATE_SLOT_TOLERANCE * interval
+            if not refresh and interval > 0 and now < opens and not self._jumps_slot(v, now >= opens - interval):
                 self._pending = True
                 self.commands_deferred += 1
                 return True
-            return self._send_target(now)
+            return self._send_target(now, take_slot=not refresh)
 
-    def _send_target(self, now: float) -> bool:
+    def _jumps_slot(self, v: float, may_borrow: bool) -> bool:
+        """Whether the target (body v, wheel target_rev_s), arriving inside a closed slot, goes out at once:
+        it slows the robot down compared with the setpoints last sent (see the module doc, "Rate limit").
+
+        A stop or a linear stop always does: each can follow only a send that moved (both wheels, or v),
+        so there are at most two per slot. A brake does if ``may_borrow`` (the slot it takes early, the next
+        one, is at most one interval ahead): a deceleration ramp under a cycle flood (the smoother's steps
+        shrink with the cycle time, each one a brake) then still sends at most twice per slot."""
+        left, right = self.target_rev_s
+        sent_left, sent_right = self.sent_rev_s
+        if left == 0.0 and right == 0.0:
+            return (sent_left, sent_right) != (0.0, 0.0)
+        if v == 0.0 and self.sent_v != 0.0:
+            return True
+        return (may_borrow and _eases(left, sent_left) and _eases(right, sent_right)
+                and (abs(left) < abs(sent_left) or abs(right) < abs(sent_right)))
+
+    def _send_target(self, now: float, take_slot: bool = True) -> bool:
         """Send target_rev_s (caller holds the send lock and checked armed / not estopped); zero instead if
-        held, or if a non-zero target is older than max_target_age_s (read right before the send)."""
+        held, or if a non-zero target is older than max_target_age_s (read right before the send).
+        ``take_slot``: a new decision takes a rate-limit slot; a watchdog refresh (``take_slot=False``) does not,
+        or refreshes between two regular cycles would push every cycle past its slot."""
         left, right = (0.0, 0.0) if self.held else self.target_rev_s
+        zeroed = self.held
         if (left or right) and self._target_t is not None and self.clock() - self._target_t > self.max_target_age_s:
             left = right = 0.0
+            zeroed = True
             self.stale_targets_zeroed += 1
         ok = self._send_all(
             [od.encode_set_input_vel(self.left.node_id, left), od.encode_set_input_vel(self.right.node_id, right)]
@@ -463,9 +499,10 @@ class DiffDriveMotors(MotorDriver):
         if ok:
             self.last_send_t = now
             self.sent_rev_s = (left, right)
+            self.sent_v = 0.0 if zeroed else self.target[0]
             self._pending = False
             interval = self.min_command_interval_s
-            if interval > 0:
+            if interval > 0 and take_slot:
                 self._next_slot = max(self._next_slot, now - RATE_SLOT_TOLERANCE * interval) + interval
         return ok
 

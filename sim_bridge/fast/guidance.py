@@ -17,7 +17,8 @@ calls cost more than the arithmetic.
   integrates the newest scan into the env's rolling log-odds map (unknown cells free) and computes the
   sub-goal, held until the next tick (all envs tick together, as one guidance thread would serve many
   robots; an episode that starts between ticks drives to its goal until the next one, as the runtime's
-  loop does before its first sub-goal). A tick replans when there is no plan yet, the map was re-centred,
+  loop does before its first sub-goal: counted in ``before_first_tick``, while ``no_path`` counts only the
+  steps the planner found no path). A tick replans when there is no plan yet, the map was re-centred,
   the plan is ``replan_period_s`` old (1 s), the robot is off the computed field, or an obstacle seen on
   the map lies on the next ``blocked_ahead_m`` of the path -- the runtime's rules. Replans are bounded to
   ``max_replans_per_step`` per vector step (forced ones first, then the oldest plans; a deferred env keeps
@@ -219,7 +220,10 @@ class SimGuidance:
         #: per env: the path's cost-to-go from its sub-goal to the goal, in metres (0 = no path / at the goal)
         self.beyond = np.zeros(n_envs)
         self._held_beyond = np.zeros(n_envs)
-        self.no_path = 0  # steps on which an env had no path (it was given the goal itself)
+        self.no_path = 0  # steps on which an env's planner had no path (it was given the goal itself)
+        #: online: steps of an episode before its first guidance tick (the env is given the goal itself, as the
+        #: runtime's loop before its first sub-goal); not in no_path, which counts only planner failures
+        self.before_first_tick = 0
         self.replans = 0
         self.kept = 0  # periodic replans skipped: the field could not change near the robot's path
         self.deferred = 0  # online replans that waited for a later step (the per-step bound)
@@ -238,6 +242,8 @@ class SimGuidance:
         self._stop = np.full((n_envs, 2), -1, np.int64)
         self._bound = np.full(n_envs, np.inf)
         self._held = np.zeros((n_envs, 2))  # online: the last tick's sub-goal (or the goal: no path)
+        self._held_no_path = np.zeros(n_envs, bool)  # online: the last tick found no path (held = the goal)
+        self._before_tick = np.zeros(n_envs, bool)  # online: no tick yet in this episode (held = the goal)
         self._wave = WaveScratch()
         self._clock = 0  # apply() calls = control steps: the guidance ticks every tick_steps of them
 
@@ -292,6 +298,8 @@ class SimGuidance:
         self.fields.clear(i)
         self._has_plan[i] = False
         self._held[i] = sc.goal
+        self._held_no_path[i] = False
+        self._before_tick[i] = True
 
     def _replan(self, idx: np.ndarray, x: np.ndarray, y: np.ndarray, goal: np.ndarray, steps: np.ndarray) -> None:
         """New fields for envs idx: their online maps as costmaps at the planning resolution (obstacles
@@ -420,11 +428,15 @@ class SimGuidance:
             self._replan(idx[np.sort(take)], x, y, goal, steps)
         have = self.fields.valid[idx]
         sub = goal[idx].copy()
+        found = np.zeros(len(idx), bool)
         if have.any():
             s, ok = subgoals(self.fields, idx[have], x[idx[have]], y[idx[have]], self.cfg.lookahead_m)
             rows = np.nonzero(have)[0]
             sub[rows[ok]] = s[ok]
+            found[rows[ok]] = True
         self._held[idx] = sub
+        self._held_no_path[idx] = ~found  # (a sub-goal equal to the goal near the end of a path is a path)
+        self._before_tick[idx] = False
         if self.cfg.subgoal_distance == "path":
             self._held_beyond[idx] = self._beyond(idx, sub, goal[idx])
 
@@ -452,7 +464,8 @@ class SimGuidance:
                 self._online_tick(on, sim, x, y, goal)
             self.subgoal[on] = self._held[on]
             self.beyond[on] = self._held_beyond[on]
-            self.no_path += int(np.all(self._held[on] == goal[on], axis=1).sum())
+            self.no_path += int(self._held_no_path[on].sum())
+            self.before_first_tick += int(self._before_tick[on].sum())
         self._clock += 1
         out = dict(obs)
         out["goal"] = self.subgoal.copy()

@@ -48,7 +48,7 @@ class TrainingShield:
         """(N, A) the shield's candidates for the env's current observation (call once after reset / step;
         ``ended`` rows started a new episode and start with no obstacle tracks)."""
         if ended is not None and ended.any():
-            self.vec.reset_tracks(ended)
+            self.vec.reset_tracks(np.asarray(ended, dtype=bool))  # a mask (integer arrays are indices there)
         ok = self.vec.admissible(self.env.raw_observation())
         self.fallbacks += int(np.count_nonzero(~ok.any(axis=1)))
         cand = self.vec.candidates(ok)

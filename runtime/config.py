@@ -111,7 +111,8 @@ class CanConfig:
     #: Send Clear_Errors before re-arming after a bus reconnect (off: a latched ODrive error stays visible).
     clear_errors_on_reconnect: bool = False
     #: Re-arm an axis that reports IDLE without an error while we drive (it rebooted, e.g. a brown-out);
-    #: at most once per rearm_idle_after_s.
+    #: at most once per rearm_idle_after_s. Both setpoints go to zero and the robot ramps up again from
+    #: rest through the velocity smoother (the old target is not re-sent).
     rearm_idle_axes: bool = True
     rearm_idle_after_s: float = _ranged(1.0, 0.01, 60.0)
     #: The ODrive's own watchdog (``axis0.config.watchdog_timeout``), written and enabled over CAN (RxSdo)

@@ -772,8 +772,9 @@ class ControlLoop:
             sent = True  # axes are held by Estop frames (tick repeats them); no Set_Input_Vel
         else:
             sent = self.motors.command(v, w)
-            if not sent:  # nothing went out (axes not armed, bus down): the drive did not follow the ramp,
-                with self._state_lock:  # so the next command that goes out ramps up from rest
+            if not sent:  # nothing went out (axes not armed, bus down, or withheld after a re-arm zeroed the
+                # setpoints: DiffDriveMotors): the drive did not follow the ramp, so the next command ramps up
+                with self._state_lock:  # from rest
                     self.smoother.restart()
         latency = self.perf_clock() - t0
         with self._state_lock:

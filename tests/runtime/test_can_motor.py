@@ -338,7 +338,9 @@ def test_rebooted_idle_axis_is_rearmed(rig):
     nodes.process()
     assert nodes.cmds(0)[:3] == [od.Cmd.SET_CONTROLLER_MODE, od.Cmd.SET_INPUT_VEL, od.Cmd.SET_AXIS_STATE]
     assert nodes.axes[0].state == od.AxisState.CLOSED_LOOP_CONTROL
-    assert nodes.axes[0].input_vel == pytest.approx(wheel_speeds(0.3, 0.0, motors.drive)[0], rel=1e-6)
+    # zero on both axes, the old target is not re-sent (the caller resumes through its acceleration ramp,
+    # tests/runtime/test_rearm_ramps_from_rest.py)
+    assert nodes.axes[0].input_vel == 0.0 and nodes.axes[1].input_vel == 0.0
     # a heartbeat from before the re-arm does not trigger another one
     nodes.axes[0].log.clear()
     clock.t += 0.01

@@ -7,6 +7,11 @@
   An axis error is reported by :meth:`axis_fault`; silent nodes are reported in :meth:`health`, not fatal.
 * Bus errors (send timeout, bus off, interface gone: ``can.CanError`` / ``OSError``) stop commanding, are
   reported, and the bus is reopened with exponential backoff from ``feed()``; axes are re-armed after.
+* A re-arm (``arm()``) leaves both setpoints at zero; the old target is not re-sent. If it comes while the
+  caller drives (an axis rebooted and reports IDLE, axis errors cleared), the caller's next velocity was
+  decided from its own ramp before the re-arm (the control loop's velocity smoother ramps from its last
+  command): that one command is withheld (``command()`` returns False, ``can.rearm_commands_withheld``), so
+  the caller ramps up again from rest (the loop restarts its smoother on False) instead of jumping to cruise.
 * ``estop()`` sends ODrive Estop frames, ``idle()`` zero velocity then Set_Axis_State(IDLE); ``hold()``
   latches zero velocity (estop_mode "zero"). Both latches are checked under the send lock right before every
   Set_Input_Vel, so a control cycle that finishes after an estop can never send a velocity after it.
@@ -205,6 +210,11 @@ class DiffDriveMotors(MotorDriver):
         self._pending = False
         self.sent_rev_s = (0.0, 0.0)
         self.sent_v = 0.0  # body v of the setpoints last sent (0 when the driver zeroed them)
+        #: the caller's last velocity went out (or waits for its slot) non-zero: its ramp is under way
+        self._caller_moving = False
+        #: a re-arm zeroed the setpoints under a moving caller: its next velocity command is withheld
+        self._withhold_next = False
+        self.rearm_commands_withheld = 0
         self.commands_deferred = 0
         self.nonfinite_commands = 0
         #: How often feed() is called (the watchdog thread's period). The refresh is due this much before
@@ -284,6 +294,8 @@ class DiffDriveMotors(MotorDriver):
                 self.sent_rev_s = (0.0, 0.0)
                 self.sent_v = 0.0
                 self._pending = False
+                self._withhold_next = self._caller_moving
+                self._caller_moving = False
                 self.last_send_t = self.last_arm_t = self.clock()
                 if self.wd_endpoints is not None:
                     self._wd_deadline = self.last_send_t + self.cfg.sdo_timeout_s
@@ -441,8 +453,9 @@ class DiffDriveMotors(MotorDriver):
     def command(self, v: float, omega: float, *, refresh: bool = False) -> bool:
         """Set the body velocity as Set_Input_Vel to both axes: now, or (within ``min_command_interval_s``
         of the previous cycle command) at the next slot; stops, brakes (:meth:`_jumps_slot`) and ``refresh``
-        go out at once. False if
-        nothing could be sent. A latched estop (``estop()``: disarmed; ``hold()``: zero) always wins."""
+        go out at once. False if nothing went out (not armed, estopped, bus down; or the first velocity after
+        a re-arm under a moving caller, see the module doc): the caller must then ramp up from rest. A
+        latched estop (``estop()``: disarmed; ``hold()``: zero) always wins."""
         with self._lock:
             self._take_rx_error()
             if self.held:
@@ -456,14 +469,28 @@ class DiffDriveMotors(MotorDriver):
             if not refresh:  # a new decision (refresh re-sends the current one: feed, hold)
                 self._target_t = now
             if not self.armed or self.estopped:
+                if not refresh:  # the caller hears that nothing went out: it ramps from rest anyway
+                    self._caller_moving = self._withhold_next = False
                 return False
+            if not refresh and self._withhold_next:
+                # decided from the caller's ramp before a re-arm zeroed the setpoints: not sent (zero stays)
+                self._withhold_next = False
+                if left or right:
+                    self.target, self.target_rev_s = (0.0, 0.0), (0.0, 0.0)
+                    self.rearm_commands_withheld += 1
+                    log.info("first command after a re-arm withheld: the caller ramps up from rest")
+                    return False
             interval = self.min_command_interval_s
             opens = self._next_slot - RATE_SLOT_TOLERANCE * interval
             if not refresh and interval > 0 and now < opens and not self._jumps_slot(v, now >= opens - interval):
                 self._pending = True
                 self.commands_deferred += 1
+                self._caller_moving = bool(left or right)
                 return True
-            return self._send_target(now, take_slot=not refresh)
+            ok = self._send_target(now, take_slot=not refresh)
+            if not refresh:  # what the caller is told went out (False: it ramps from rest anyway)
+                self._caller_moving = ok and bool(left or right)
+            return ok
 
     def _jumps_slot(self, v: float, may_borrow: bool) -> bool:
         """Whether the target (body v, wheel target_rev_s), arriving inside a closed slot, goes out at once:
@@ -532,11 +559,9 @@ class DiffDriveMotors(MotorDriver):
             elif self.cfg.rearm_idle_axes and self.armed and (idle := self._idle_axes()):
                 if self.last_arm_t is None or self.clock() - self.last_arm_t >= self.cfg.rearm_idle_after_s:
                     log.warning("axis %s reports IDLE while driving (rebooted?): re-arming", idle)
-                    target = self.target
+                    # zero on both axes, not the old target: the caller resumes through its acceleration
+                    # ramp from rest (arm() withholds its next command, decided before the re-arm)
                     self.arm()
-                    # re-sent, not decided anew (refresh keeps _target_t): it ages as before, so a target
-                    # older than max_target_age_s goes out as zero here too
-                    self.command(*target, refresh=True)
             self._check_watchdog()
             if (not self.armed and self.hw_watchdog == "failed" and self.bus_ok and not self.estopped
                     and self.clock() >= self._next_wd_retry):
@@ -563,6 +588,7 @@ class DiffDriveMotors(MotorDriver):
             self.estopped = True
             self.armed = False
             self._pending = False
+            self._caller_moving = False  # the caller's own stop: it knows it starts again from rest
             self._wd_deadline = None
             ok = self._send_all([od.encode_estop(n.node_id) for n in (self.left, self.right)])
             self._flush_log()
@@ -744,6 +770,7 @@ class DiffDriveMotors(MotorDriver):
                 "commands_deferred": self.commands_deferred,
                 "nonfinite_commands": self.nonfinite_commands,
                 "stale_targets_zeroed": self.stale_targets_zeroed,
+                "rearm_commands_withheld": self.rearm_commands_withheld,
                 "hw_watchdog": {
                     "state": self.hw_watchdog,
                     "timeout_s": self.hw_watchdog_timeout_s,

@@ -213,7 +213,7 @@ class ShieldConfig:
     #: Surface clearance (m) an action must keep.
     margin_m: float = _ranged(0.15, 0.0, 1.0)
     #: Minimum time to collision (s) with static scan points / with predicted moving obstacles (<= horizon_s).
-    ttc_min_s: float = _ranged(0.5, 0.0, 5.0)
+    ttc_min_s: float = _ranged(0.8, 0.0, 5.0)
     ttc_moving_min_s: float = _ranged(1.0, 0.0, 5.0)
     #: Angular sectors the scan is min-pooled into (used when the beam count is a multiple of it).
     bins: int = _ranged(180, 8, 4096)
@@ -229,9 +229,29 @@ class ShieldConfig:
     max_speed_mps: float = _ranged(2.5, 0.1, 10.0)
     #: Weight of the previous velocity estimate in the low-pass (0 = raw frame difference).
     velocity_smoothing: float = _ranged(0.5, 0.0, 0.95)
-    #: No admissible action: "least_bad" (the action that stays clear longest, ties by Q) or "brake_turn"
-    #: (v = 0 and the best-Q turn in place).
+    #: No admissible action: "least_bad" (the action that stays clear longest, ties by Q), "max_clearance" (the
+    #: largest smallest clearance along the rollout, ties by Q; fewer near-misses at walls, more collisions in
+    #: flows of people) or "brake_turn" (v = 0 and the best-Q turn in place).
     fallback: str = "least_bad"
+    #: Segments of fewer sectors are not tracked as people (1 = every segment; a wall seen at a grazing angle
+    #: breaks into one-sector segments whose centroids slide with the robot and looked like motion).
+    min_segment_sectors: int = _ranged(2, 1, 64)
+    #: Tracked moving segments' points stay static points too (false: only their predicted disc, the rule
+    #: before 2026-12-17, under which a wall taken for a person vanished from the static check).
+    moving_points_static: bool = True
+    #: When nothing but turning in place is allowed, keep turning the way the first such cycle chose until a
+    #: moving action is allowed again (false: the policy's Q picks the turn every cycle, which dithered).
+    hold_turn: bool = True
+    #: A tracked segment counts as moving after this many cycles in a row above min_speed_mps (1 = at once;
+    #: one centroid jump, e.g. sectors re-cut while the robot turns in place, is no person).
+    confirm_cycles: int = _ranged(2, 1, 10)
+    #: Inside margin_m of a scan point, only the admissible actions that take the robot back out (clearance
+    #: >= margin_m after ttc_min_s; the farthest out when none does). false: any admissible action (the policy
+    #: may stay inside, as long as it does not come closer).
+    escape: bool = True
+    #: Track only segments standing in front of both neighbours (both neighbouring sectors farther), as a
+    #: person does; false: every segment (a wall at a grazing angle breaks into pieces that look like movers).
+    foreground_only: bool = True
 
 
 @dataclass
@@ -402,7 +422,7 @@ class RuntimeConfig:
         _choice("safety.estop_mode", s.estop_mode, ("odrive", "zero"))
         check_release_sources("safety.estop_release_sources", s.estop_release_sources)
         sh = self.shield
-        _choice("shield.fallback", sh.fallback, ("least_bad", "brake_turn"))
+        _choice("shield.fallback", sh.fallback, ("least_bad", "max_clearance", "brake_turn"))
         if max(sh.ttc_min_s, sh.ttc_moving_min_s) > sh.horizon_s:
             raise ConfigError(f"shield.ttc_min_s / ttc_moving_min_s must not exceed shield.horizon_s ({sh.horizon_s})")
         if sh.min_speed_mps >= sh.max_speed_mps:

@@ -52,7 +52,11 @@ from hdlrm.runtime.contract.model_meta import PolicyMetadata
 from hdlrm.runtime.policies.base import Action
 
 #: What to do when no action is admissible (ShieldParams.fallback).
-FALLBACKS = ("least_bad", "brake_turn")
+FALLBACKS = ("least_bad", "max_clearance", "brake_turn")
+
+#: m: fallback "max_clearance" treats rollouts whose smallest clearance is this close to the best one as equal
+#: (the policy's Q then picks among them): below the LiDAR's noise, so noise does not decide.
+CLEARANCE_TIE_M = 0.002
 
 _NO_RETURN = 1.0e3  # m: where a sector without a return is put (beyond every reach)
 
@@ -74,7 +78,7 @@ class ShieldParams:
     horizon_s: float = 1.0
     steps: int = 10
     margin_m: float = 0.15
-    ttc_min_s: float = 0.5
+    ttc_min_s: float = 0.8
     ttc_moving_min_s: float = 1.0
     bins: int = 180
     track_moving: bool = True
@@ -85,6 +89,12 @@ class ShieldParams:
     max_speed_mps: float = 2.5
     velocity_smoothing: float = 0.5
     fallback: str = "least_bad"
+    min_segment_sectors: int = 2
+    moving_points_static: bool = True
+    hold_turn: bool = True
+    confirm_cycles: int = 2
+    escape: bool = True
+    foreground_only: bool = True
 
     def __post_init__(self) -> None:
         checks = (
@@ -104,6 +114,8 @@ class ShieldParams:
             ("max_speed_mps", self.max_speed_mps > self.min_speed_mps),
             ("velocity_smoothing", 0 <= self.velocity_smoothing < 1),
             ("fallback", self.fallback in FALLBACKS),
+            ("min_segment_sectors", self.min_segment_sectors >= 1),
+            ("confirm_cycles", self.confirm_cycles >= 1),
         )
         for name, ok in checks:
             if not ok:
@@ -181,6 +193,11 @@ class SafetyShield:
         self._last_reach2 = -1.0
         self._last_mviol: np.ndarray | None = None
         self._steps_clear: np.ndarray | None = np.full(n_a, n_t, dtype=np.int64)
+        self._min_clearance: np.ndarray | None = np.full(n_a, np.inf)
+        self._static_min_clearance = np.full(n_a, np.inf)  # the same to the static points alone
+        self._last_rf = np.zeros(0)
+        self._last_geom: _ScanLayout | None = None
+        self._last_discs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._v0w0 = (0.0, 0.0)  # the last cycle's measured (v, omega), and whether its rollouts are computed
         self._rolled_out = False
         self.reset()
@@ -188,7 +205,9 @@ class SafetyShield:
     def reset(self) -> None:
         self._prev_c: list[complex] = []  # previous cycle's candidate centroids, odometry frame (x + iy)
         self._prev_v: list[complex] = []  # their velocities
+        self._prev_k: list[int] = []  # their cycles in a row above min_speed_mps
         self._prev_t = 0.0
+        self._turn = 0.0  # sign of the in-place turn held while nothing but turning in place is allowed
 
     # --- scan geometry ---------------------------------------------------------------------------------
     def _geometry(self, n: int, angle_min: float, inc: float) -> _ScanLayout:
@@ -223,35 +242,54 @@ class SafetyShield:
         cz = np.add.reduceat(z, starts)
         cz /= counts
         width = np.abs(z[bounds[1:] - 1] - z[starts])
-        cand = ((width < p.max_width_m) & (np.abs(cz) < self.track_range)).nonzero()[0]
+        # a single sector is no person: a wall seen at a grazing angle breaks into one-sector segments (the
+        # range jump between neighbouring sectors exceeds the tolerance), and their centroids slide along the
+        # wall as the robot moves, which looked like motion (docs/shield.md, "Walls taken for people")
+        keep = (width < p.max_width_m) & (np.abs(cz) < self.track_range) & (counts >= p.min_segment_sectors)
+        if p.foreground_only:
+            # a person stands in front of what is behind them: both neighbouring sectors lie farther. A wall
+            # seen at a grazing angle is cut into a chain of pieces whose ranges climb steadily (one neighbour
+            # nearer, one farther); while the robot turns in place their centroids slide along the wall, which
+            # looked like people walking into the robot. The scan is a full circle: the neighbours wrap around.
+            ends = bounds[1:] - 1
+            keep &= (rf[starts - 1] > rf[starts]) & (rf[(ends + 1) % n] > rf[ends])
+        cand = keep.nonzero()[0]
         kz = cz[cand]
         rot = complex(math.cos(pose[2]), math.sin(pose[2]))
         cur = (kz * rot + complex(pose[0], pose[1])).tolist()  # centroids in the odometry frame
         prev, dt = self._prev_c, t - self._prev_t
         if not prev or not cur or dt <= 1e-3 or dt > TRACK_MAX_AGE_S:  # nothing recent to match: new tracks
             self._prev_c, self._prev_v, self._prev_t = cur, [0j] * len(cur), t
+            self._prev_k = [0] * len(cur)
             return self._none_c, self._none_c, self._none_r, self._no_mask
         # a handful of candidates (2-6 in the benchmark's worlds): plain Python beats ~25 numpy calls here
         a = p.velocity_smoothing
         gain = (1 - a) / dt
-        prev_v = self._prev_v
+        prev_v, prev_k, confirm = self._prev_v, self._prev_k, p.confirm_cycles
         vel: list[complex] = []
+        streak: list[int] = []
         moving: list[int] = []
         for i, c in enumerate(cur):
             dist = [abs(c - b) for b in prev]
             j = dist.index(min(dist))  # nearest previous centroid (the first on a tie)
             v = 0j
+            k = 0
             if dist[j] < p.gate_m:
                 v = gain * (c - prev[j]) + a * prev_v[j]
                 sp = abs(v)
                 if sp >= p.min_speed_mps:
                     v = v * min(p.max_speed_mps / max(sp, 1e-9), 1.0)  # capped
-                    if v:
+                    # moving only after confirm_cycles cycles in a row above min_speed_mps: one centroid jump
+                    # (a segment that split or merged differently, sectors that rotated with the robot turning
+                    # in place) is no person
+                    k = prev_k[j] + 1
+                    if v and k >= confirm:
                         moving.append(i)
                 else:
                     v = 0j  # too slow to tell from noise
             vel.append(v)
-        self._prev_c, self._prev_v, self._prev_t = cur, vel, t
+            streak.append(k)
+        self._prev_c, self._prev_v, self._prev_t, self._prev_k = cur, vel, t, streak
         if not moving:
             return self._none_c, self._none_c, self._none_r, self._no_mask
         mv = np.array(moving)
@@ -301,8 +339,8 @@ class SafetyShield:
         if p.track_moving:
             mz, mvel, mrad, mask = self._moving(g, rf, rf * g.direction, pose, t)
             n_moving = len(mz)
-            if n_moving:
-                near &= ~mask
+            if n_moving and not p.moving_points_static:
+                near &= ~mask  # the old rule: a tracked segment's points only as its predicted disc
         # the rollouts are computed when something is near enough to need them (often nothing is)
         self._rolled_out = False
         self._v0w0 = (v0, w0)
@@ -364,7 +402,10 @@ class SafetyShield:
                 if self._k_moving:
                     ok &= ~np.logical_or.reduce(mviol[: self._k_moving], axis=0)
         self._last_rows, self._last_reach2, self._last_mviol = g.point_rows, reach_s2, mviol
+        self._last_rf, self._last_geom = rf, g
+        self._last_discs = (mz, mvel, mrad) if mviol is not None else None
         self._steps_clear = None
+        self._min_clearance = None
         return ok, n_moving
 
     @property
@@ -375,6 +416,46 @@ class SafetyShield:
         if self._steps_clear is None:
             self._steps_clear = self._compute_steps_clear()
         return self._steps_clear
+
+    @property
+    def min_clearance(self) -> np.ndarray:
+        """(A,) each action's smallest surface clearance (m) along its rollout of the last cycle, over the whole
+        horizon, to the static points within reach and to the moving discs: the ``max_clearance`` fallback's
+        ranking. Exact below ``margin_m`` + 5 cm (farther points cannot come closer than that); ``inf`` when
+        nothing is within reach. Computed on demand (only the fallback needs it)."""
+        if self._min_clearance is None:
+            self._min_clearance = self._compute_min_clearance()
+        return self._min_clearance
+
+    def _compute_min_clearance(self) -> np.ndarray:
+        p = self.p
+        n_a, n_t = len(self.actions), p.steps
+        clear = np.full(n_a, np.inf)
+        self._static_min_clearance = clear
+        g = self._last_geom
+        if self._last_near is not None and g is not None:
+            self._ensure_rollouts()
+            rf = self._last_rf[self._last_near]
+            rows = np.empty((len(rf), 3))
+            np.multiply(rf[:, None], g.neg2_unit[self._last_near], out=rows[:, :2])
+            np.multiply(rf, rf, out=rows[:, 2])
+            d2 = np.minimum.reduce(rows @ self._xy1, axis=0)  # |X - p|^2 - |X|^2, nearest point per rollout point
+            d2 += self._norm2
+            np.maximum(d2, 0.0, out=d2)
+            clear = np.sqrt(d2.reshape(n_t, n_a).min(axis=0)) - p.robot_radius_m
+            self._static_min_clearance = clear.copy()
+        if self._last_discs is not None:
+            self._ensure_rollouts()
+            mz, mvel, mrad = self._last_discs
+            traj = self._traj
+            traj.real = self._xy[0]
+            traj.imag = self._xy[1]
+            mpos = mvel[:, None] * self.t
+            mpos += mz[:, None]
+            dm = np.abs(traj - mpos[:, :, None])
+            dm -= (mrad + p.robot_radius_m)[:, None, None]
+            np.minimum(clear, np.minimum.reduce(np.minimum.reduce(dm, axis=0), axis=0), out=clear)
+        return clear
 
     def _ensure_rollouts(self) -> None:
         if not self._rolled_out:
@@ -399,15 +480,16 @@ class SafetyShield:
         q = np.asarray(q, dtype=np.float64).reshape(-1)
         ok, n_moving = self.admissible(ranges, angle_min, angle_increment, v0, w0, pose, t)
         best = int(q.argmax())
-        if ok[best]:
-            v, w = self._action_list[best]
-            return ShieldDecision(best, v, w, False, False, int(np.count_nonzero(ok)), n_moving)
         n_ok = int(np.count_nonzero(ok))
         if n_ok:
-            i = int(np.where(ok, q, -np.inf).argmax())
+            cand = self.hold_turn(self.escape(ok), q)
+            if cand[best]:
+                v, w = self._action_list[best]
+                return ShieldDecision(best, v, w, False, False, n_ok, n_moving)
+            i = int(np.where(cand, q, -np.inf).argmax())
             return ShieldDecision(i, float(self.actions[i, 0]), float(self.actions[i, 1]), i != best, False, n_ok,
                                   n_moving)
-        cand = self.fallback_candidates()
+        cand = self.hold_turn(self.fallback_candidates(), q)
         i = int(np.where(cand, q, -np.inf).argmax()) if cand.any() else -1
         if i < 0:  # brake_turn with no in-place entry in the table: brake, no turn
             return ShieldDecision(-1, 0.0, 0.0, True, True, 0, n_moving)
@@ -415,14 +497,76 @@ class SafetyShield:
 
     def fallback_candidates(self) -> np.ndarray:
         """(A,) the actions the fallback picks among (the best Q of them) after a cycle with none admissible:
-        ``least_bad``: those whose rollout stays clear longest; ``brake_turn``: the in-place entries (v = 0;
-        none in the table: empty, the shield brakes with omega = 0)."""
+        ``max_clearance``: those whose rollout keeps the largest smallest clearance (within
+        :data:`CLEARANCE_TIE_M` of the best); ``least_bad``: those whose rollout stays clear longest;
+        ``brake_turn``: the in-place entries (v = 0; none in the table: empty, the shield brakes with
+        omega = 0)."""
+        if self.p.fallback == "max_clearance":
+            clear = self.min_clearance
+            best_clear: np.ndarray = clear >= clear.max() - CLEARANCE_TIE_M
+            # among the ties, the static points decide: a disc predicted to sweep through the robot whatever
+            # it does makes every action tie, and the policy's Q must not then pick the one that closes in on
+            # the wall beside it (repeated each such cycle, that walked the robot into walls)
+            static = np.where(best_clear, self._static_min_clearance, -np.inf)
+            keep: np.ndarray = static >= static.max() - CLEARANCE_TIE_M
+            return keep
         if self.p.fallback == "least_bad":
             steps = self.steps_clear
             longest: np.ndarray = steps == steps.max()
             return longest
         in_place: np.ndarray = self.actions[:, 0] == 0.0
         return in_place
+
+    def escape(self, ok: np.ndarray) -> np.ndarray:
+        """The admissible actions narrowed, while the robot is inside ``margin_m`` of a scan point
+        (``escape``), to those that take it back out: clearance >= ``margin_m`` at the end of the
+        ``ttc_min_s`` window, or, when none does, the ones that get farthest out. Admissibility alone only
+        forbids coming closer to a point already inside the margin, so a policy that does not know the way out
+        (it was rarely trained there) spun in place or sidled along a wall below the 0.1 m near-miss line
+        for hundreds of cycles (docs/shield.md). Static points only; computed only inside the margin."""
+        p = self.p
+        near, g = self._last_near, self._last_geom
+        if not p.escape or near is None or g is None or not ok.any():
+            return ok
+        rf = self._last_rf[near]
+        if float(rf.min()) - p.robot_radius_m >= p.margin_m:
+            return ok
+        self._ensure_rollouts()
+        n_a = len(self.actions)
+        k = max(self._k_static, 1)
+        rows = np.empty((len(rf), 3))
+        np.multiply(rf[:, None], g.neg2_unit[near], out=rows[:, :2])
+        np.multiply(rf, rf, out=rows[:, 2])
+        cols = slice((k - 1) * n_a, k * n_a)  # every action's rollout point at the end of the window
+        d2 = np.minimum.reduce(rows @ self._xy1[:, cols], axis=0)
+        d2 += self._norm2[cols]
+        clear = np.sqrt(np.maximum(d2, 0.0)) - p.robot_radius_m
+        out: np.ndarray = ok & (clear >= p.margin_m)
+        if out.any():
+            return out
+        clear = np.where(ok, clear, -np.inf)
+        farthest: np.ndarray = clear >= clear.max() - CLEARANCE_TIE_M
+        return farthest
+
+    def hold_turn(self, cand: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """The candidates narrowed to the in-place turn direction held from the previous cycles, when nothing
+        but turning in place is left (``hold_turn``). Next to a wall the shield can leave only the two
+        in-place turns; the policy's Q-values of turning left and right (rarely taken, barely trained) then
+        swap from one cycle to the next, the robot turns back and forth on the spot and never faces a free
+        direction (the timeouts the shield caused in semi and corridor, docs/shield.md). Held: the direction
+        the first such cycle's best Q chose, until a moving action is a candidate again or the episode
+        resets."""
+        if not self.p.hold_turn:
+            return cand
+        w = self.actions[:, 1]
+        if not cand.any() or bool((cand & (self.actions[:, 0] != 0.0)).any()):
+            self._turn = 0.0
+            return cand
+        if self._turn == 0.0:
+            self._turn = float(np.sign(w[int(np.where(cand, q, -np.inf).argmax())]))
+            return cand
+        held: np.ndarray = cand & (np.sign(w) == self._turn)
+        return held if held.any() else cand
 
 
 class _ScanLayout:
@@ -504,13 +648,20 @@ class VecShield:
                 (float(pose[i, 0]), float(pose[i, 1]), float(pose[i, 2])), t)
         return ok
 
-    def candidates(self, ok: np.ndarray) -> np.ndarray:
+    def candidates(self, ok: np.ndarray, q: np.ndarray | None = None) -> np.ndarray:
         """(N, A) what the shield chooses among (the best Q of them) after :meth:`admissible` gave ``ok``: the
         admissible actions, or for a robot with none its fallback's candidates
-        (:meth:`SafetyShield.fallback_candidates`; may be empty: brake_turn without in-place entries)."""
+        (:meth:`SafetyShield.fallback_candidates`; may be empty: brake_turn without in-place entries). With
+        the policy's Q-values ``q`` (N, A), the in-place turn direction is held as in
+        :meth:`SafetyShield.hold_turn` (the deciding policy passes them; training's candidate sets, whose
+        exploration picks among them at random, do not)."""
         cand = ok.copy()
-        for i in np.flatnonzero(~ok.any(axis=1)):
-            cand[i] = self.shields[i].fallback_candidates()
+        for i in range(len(cand)):
+            sh = self.shields[i]
+            cand[i] = sh.escape(ok[i]) if ok[i].any() else sh.fallback_candidates()
+        if q is not None and self.params.hold_turn:
+            for i in range(len(cand)):
+                cand[i] = self.shields[i].hold_turn(cand[i], q[i])
         return cand
 
     @staticmethod
@@ -592,7 +743,7 @@ class ShieldedPolicy:
             self.vec.reset(len(q))
         ok = self.vec.admissible(obs)
         fallback = ~ok.any(axis=1)
-        idx = self.vec.choose(q, self.vec.candidates(ok))
+        idx = self.vec.choose(q, self.vec.candidates(ok, q))
         chosen = self.actions[np.maximum(idx, 0)]
         v = np.where(idx >= 0, chosen[:, 0], 0.0)
         w = np.where(idx >= 0, chosen[:, 1], 0.0)

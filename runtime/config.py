@@ -250,8 +250,9 @@ class ShieldConfig:
     #: may stay inside, as long as it does not come closer).
     escape: bool = True
     #: Track only segments standing in front of both neighbours (both neighbouring sectors farther), as a
-    #: person does; false: every segment (a wall at a grazing angle breaks into pieces that look like movers).
-    foreground_only: bool = True
+    #: lone person does. Off by default: it removes most phantom movers at walls, but also people next to
+    #: other people or objects, and cost 1-2 points of SR in structured/maze (docs/shield.md).
+    foreground_only: bool = False
 
 
 @dataclass

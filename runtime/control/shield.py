@@ -94,7 +94,7 @@ class ShieldParams:
     hold_turn: bool = True
     confirm_cycles: int = 2
     escape: bool = True
-    foreground_only: bool = True
+    foreground_only: bool = False
 
     def __post_init__(self) -> None:
         checks = (

@@ -63,11 +63,14 @@ def test_a_wall_seen_at_a_grazing_angle_is_not_a_moving_obstacle() -> None:
 
 def test_turning_in_place_next_to_walls_does_not_make_movers() -> None:
     """In a corner the robot turns in place; the re-cut sectors moved the segments' centroids (4-7 phantom
-    movers per cycle before). A free wall end in front of open space still can (docs/shield.md, Limits)."""
+    movers every cycle before; with the defaults one in 20 cycles, with foreground_only none). A free wall
+    end in front of open space still can (docs/shield.md, Limits)."""
     corner = [(-3.0, 0.40, 3.0, 0.40), (0.45, -3.0, 0.45, 3.0)]
     poses = [(0.0, 0.0, 0.12 * k) for k in range(20)]
     assert min(drive(SafetyShield(ACTIONS, ShieldParams(**OLD_TRACKER)), corner, poses, 0.0, 1.2)[1:]) >= 3
-    assert drive(SafetyShield(ACTIONS, ShieldParams()), corner, poses, 0.0, 1.2) == [0] * len(poses)
+    assert sum(drive(SafetyShield(ACTIONS, ShieldParams()), corner, poses, 0.0, 1.2)) <= 1
+    foreground = SafetyShield(ACTIONS, ShieldParams(foreground_only=True))
+    assert drive(foreground, corner, poses, 0.0, 1.2) == [0] * len(poses)
 
 
 def test_a_tracked_segments_points_stay_static_points() -> None:

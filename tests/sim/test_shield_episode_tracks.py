@@ -42,7 +42,7 @@ def test_a_track_older_than_the_bound_leaves_no_stale_velocity() -> None:
     """A person walks toward the robot for one cycle and then stands: right after, the smoothed velocity still
     says 'moving' (the tracker's low-pass); after a stop longer than TRACK_MAX_AGE_S it says nothing."""
     def walk_then_stand(gap_s: float) -> int:
-        sh = SafetyShield(ACTIONS, ShieldParams())
+        sh = SafetyShield(ACTIONS, ShieldParams(confirm_cycles=1))  # moving after one matched cycle
         sh.admissible(disc_ranges(2.0, 0.0), -math.pi, INC, 0.0, 0.0, (0.0, 0.0, 0.0), 0.0)
         _, moving = sh.admissible(disc_ranges(1.9, 0.0), -math.pi, INC, 0.0, 0.0, (0.0, 0.0, 0.0), 0.1)
         assert moving == 1  # 1 m/s toward the robot, low-passed
@@ -56,7 +56,7 @@ def test_a_track_older_than_the_bound_leaves_no_stale_velocity() -> None:
 
 def test_reset_tracks_takes_indices_or_a_mask() -> None:
     for rows in ([1], np.array([1]), np.array([False, True, False])):
-        vec = VecShield(ACTIONS, ShieldParams(), n_robots=3, period_s=0.1)
+        vec = VecShield(ACTIONS, ShieldParams(confirm_cycles=1), n_robots=3, period_s=0.1)  # one cycle: moving
         vec.admissible(batch([2.0, 2.0, 2.0]))
         vec.reset_tracks(rows)  # robot 1 started a new episode (same pose: no jump)
         vec.admissible(batch([1.9, 1.9, 1.9]))

@@ -7,26 +7,35 @@ surface clearance (centre distance minus ``robot_radius_m``) to
 
 * the current scan's points (min-pooled into ``bins`` angular sectors; only points within reach), and
 * moving obstacles' predicted points: the scan is cut into segments (neighbouring sectors whose ranges
-  differ by less than ``segment_jump_m`` + 5 % of the range); segments narrower than ``max_width_m``
+  differ by less than ``segment_jump_m`` + 5 % of the range); segments narrower than ``max_width_m`` and
+  of at least ``min_segment_sectors`` sectors (with ``foreground_only``: both neighbouring sectors farther)
   are candidate people; their centroids, put in the odometry frame, are matched to the previous cycle's
-  (nearest within ``gate_m``), which gives a velocity (low-passed, clipped to ``max_speed_mps``); the
-  points of segments faster than ``min_speed_mps`` are moved at that constant velocity along the horizon
-  (and are not used as static points).
+  (nearest within ``gate_m``), which gives a velocity (low-passed, clipped to ``max_speed_mps``); segments
+  faster than ``min_speed_mps`` for ``confirm_cycles`` cycles in a row become discs moved at that constant
+  velocity along the horizon (their points stay static points too, ``moving_points_static``: a tracker may
+  add predictions, never remove what the scan shows now).
 
 An action's time to collision is the first rollout time at which the clearance falls below ``margin_m``
 (``inf`` if it never does within the horizon). An action is admissible when its time to collision with
-static points is at least ``ttc_min_s`` (with "hold the action" rollouts this leaves room to brake: at
-0.8 m/s and 1 m/s^2 a stop needs 0.32 m, covered in 0.4 s) and with predicted moving obstacles at least
+static points is at least ``ttc_min_s`` (0.8 s: a stop from 0.8 m/s at 1 m/s^2 takes that long, so the "hold
+the action" rollouts cover what the robot sweeps before it could stand still) and with predicted moving
+obstacles at least
 ``ttc_moving_min_s`` (longer, because people keep coming after the robot stops). When the robot is
-already closer than ``margin_m`` to something, the threshold becomes the current clearance minus 1 cm, so
-actions that open the gap stay admissible and those that close it do not.
+already closer than ``margin_m`` to a point, that point's threshold becomes its current clearance minus
+1 cm, so actions that open the gap stay admissible and those that close it do not; ``escape`` then narrows
+the candidates to the actions that get back out of the margin within ``ttc_min_s``.
 
-The shield takes the best Q among admissible actions. If none is admissible, the fallback
-(``fallback``) is either
+The shield takes the best Q among the candidates: the admissible actions (after ``escape``), or the
+fallback's; when only in-place turns are left, ``hold_turn`` keeps the direction the first such cycle chose
+(the policy's Q of turning left and right flipped from cycle to cycle next to walls). If none is admissible,
+the fallback (``fallback``) is
 
 * ``"least_bad"`` (default): the action whose rollout stays clear longest (the most steps before its
   first violation; ties broken by Q). Next to a wall that is braking or turning in place; in a crowd that
   does not see the robot it is often stepping aside, where braking would wait to be hit; or
+* ``"max_clearance"``: the action whose rollout keeps the largest smallest clearance over the horizon (ties
+  within CLEARANCE_TIE_M, then the larger static clearance, then Q); fewer wall contacts, more collisions in
+  flows of people (docs/shield.md); or
 * ``"brake_turn"``: *brake and turn in place*: v = 0 (the drive decelerates at its limit) with the omega of
   the best-Q in-place action of the table (v = 0 entries), or omega = 0 if the table has none. Turning in
   place does not move the disc footprint, so it never reduces static clearance.

@@ -527,8 +527,8 @@ class SafetyShield:
         return in_place
 
     def escape(self, ok: np.ndarray) -> np.ndarray:
-        """The admissible actions narrowed, while the robot is inside ``margin_m`` of a scan point
-        (``escape``), to those that take it back out: clearance >= ``margin_m`` at the end of the
+        """The admissible actions narrowed, while the robot is inside ``margin_m`` of a scan point outside its
+        footprint (``escape``), to those that take it back out: clearance >= ``margin_m`` at the end of the
         ``ttc_min_s`` window, or, when none does, the ones that get farthest out. Admissibility alone only
         forbids coming closer to a point already inside the margin, so a policy that does not know the way out
         (it was rarely trained there) spun in place or sidled along a wall below the 0.1 m near-miss line
@@ -537,14 +537,18 @@ class SafetyShield:
         near, g = self._last_near, self._last_geom
         if not p.escape or near is None or g is None or not ok.any():
             return ok
-        rf = self._last_rf[near]
-        if float(rf.min()) - p.robot_radius_m >= p.margin_m:
+        # points inside the disc footprint are left out: no surface can be there without a collision, but the
+        # runtime loop turns invalid beams into points at range_min, and escaping those would override the
+        # policy every cycle (the admissibility check still keeps the robot from closing in on them)
+        sel = near & (self._last_rf >= p.robot_radius_m)
+        rf = self._last_rf[sel]
+        if not len(rf) or float(rf.min()) - p.robot_radius_m >= p.margin_m:
             return ok
         self._ensure_rollouts()
         n_a = len(self.actions)
         k = max(self._k_static, 1)
         rows = np.empty((len(rf), 3))
-        np.multiply(rf[:, None], g.neg2_unit[near], out=rows[:, :2])
+        np.multiply(rf[:, None], g.neg2_unit[sel], out=rows[:, :2])
         np.multiply(rf, rf, out=rows[:, 2])
         cols = slice((k - 1) * n_a, k * n_a)  # every action's rollout point at the end of the window
         d2 = np.minimum.reduce(rows @ self._xy1[:, cols], axis=0)

@@ -190,3 +190,15 @@ def test_min_clearance_matches_a_plain_reference() -> None:
                 want[a] = min(want[a], float(np.hypot(px - x, py - y).min()) - p.robot_radius_m)
         np.testing.assert_allclose(got, want, atol=1e-6)
         assert (sh.fallback_candidates() == (want >= want.max() - CLEARANCE_TIE_M)).all()
+
+
+def test_escape_ignores_points_inside_the_footprint() -> None:
+    """The runtime loop turns invalid beams into points at range_min (0.1 m, inside the 0.2 m disc): no surface
+    can be there, and escaping them would override the policy every cycle (tests/runtime/test_input_validation
+    caught it: the shield drove faster than the policy asked)."""
+    ranges = cast([(3.0, -5.0, 3.0, 5.0)], (0.0, 0.0, 0.0))
+    ranges[:50] = 0.1  # 50 invalid beams behind the robot
+    q = np.zeros(len(ACTIONS))
+    q[index(0.4, 0.0)] = 1.0
+    d = SafetyShield(ACTIONS, ShieldParams()).select(q, ranges, A_MIN, INC, 0.0, 0.0)
+    assert d.action == index(0.4, 0.0) and not d.overridden

@@ -251,7 +251,8 @@ class ShieldConfig:
     escape: bool = True
     #: Track only segments standing in front of both neighbours (both neighbouring sectors farther), as a
     #: lone person does. Off by default: it removes most phantom movers at walls, but also people next to
-    #: other people or objects, and cost 1-2 points of SR in structured/maze (docs/shield.md).
+    #: other people or objects; it cost 1.4 points of SR in structured and put maze's CR above DWA's
+    #: (docs/shield.md).
     foreground_only: bool = False
 
 

@@ -207,6 +207,7 @@ class SafetyShield:
         self._last_rf = np.zeros(0)
         self._last_geom: _ScanLayout | None = None
         self._last_discs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._last_mover_mask: np.ndarray | None = None  # (sectors,) the last cycle's sectors of tracked movers
         self._v0w0 = (0.0, 0.0)  # the last cycle's measured (v, omega), and whether its rollouts are computed
         self._rolled_out = False
         self.reset()
@@ -345,9 +346,12 @@ class SafetyShield:
         near = rf < self.reach
         n_moving = 0
         mz = mvel = mrad = self._none_c
+        self._last_mover_mask = None
         if p.track_moving:
             mz, mvel, mrad, mask = self._moving(g, rf, rf * g.direction, pose, t)
             n_moving = len(mz)
+            if n_moving:
+                self._last_mover_mask = mask
             if n_moving and not p.moving_points_static:
                 near &= ~mask  # the old rule: a tracked segment's points only as its predicted disc
         # the rollouts are computed when something is near enough to need them (often nothing is)
@@ -541,6 +545,10 @@ class SafetyShield:
         # runtime loop turns invalid beams into points at range_min, and escaping those would override the
         # policy every cycle (the admissibility check still keeps the robot from closing in on them)
         sel = near & (self._last_rf >= p.robot_radius_m)
+        if self._last_mover_mask is not None:
+            # people passing close are the discs' business: escaping their points made the robot dodge every
+            # passer-by in a corridor flow (docs/shield.md)
+            sel = sel & ~self._last_mover_mask
         rf = self._last_rf[sel]
         if not len(rf) or float(rf.min()) - p.robot_radius_m >= p.margin_m:
             return ok

@@ -131,9 +131,16 @@ def make_rig(tmp_path, cfg: RuntimeConfig | None = None, prefer=(0.4, 0.0), meta
     return rig
 
 
-def rig_with_goal(tmp_path) -> Iterator[Rig]:
-    """The body of the tests' common ``rig`` fixture: a default rig with a goal 5 m ahead, closed after."""
-    r = make_rig(tmp_path)
+def rig_with_goal(tmp_path, cfg: RuntimeConfig | None = None, **kw) -> Iterator[Rig]:
+    """The body of the tests' common ``rig`` fixture: a rig (default, or ``make_rig(tmp_path, cfg, **kw)``)
+    with a goal 5 m ahead, closed after."""
+    r = make_rig(tmp_path, cfg, **kw)
     r.loop.on_goal(goal_msg(5.0, 0.0))
     yield r
     r.close()
+
+
+def motor_rev_s(v: float) -> float:
+    """Left wheel motor rev/s for linear velocity v (m/s) with the bundled robot (unsigned)."""
+    r = RuntimeConfig().robot
+    return v / (2 * math.pi * r.wheel_radius_m) * r.gear_ratio

@@ -8,10 +8,8 @@ smoother from rest. An estop release already ramped from rest (the estop is a st
 
 from __future__ import annotations
 
-import math
-
 import pytest
-from helpers.loop_rig import goal_msg, make_rig
+from helpers.loop_rig import goal_msg, make_rig, motor_rev_s, rig_with_goal
 
 from hdlrm.runtime.config import RuntimeConfig
 from hdlrm.runtime.drivers.odrive import cansimple as od
@@ -19,19 +17,14 @@ from hdlrm.runtime.drivers.odrive import cansimple as od
 STEP = 0.1  # the shipped policy's control period; the bundled robot's 1 m/s^2 gives 0.1 m/s per step
 
 
-def _rev_s(v: float) -> float:
-    r = RuntimeConfig().robot
-    return v / (2 * math.pi * r.wheel_radius_m) * r.gear_ratio
+_rev_s = motor_rev_s
 
 
 @pytest.fixture
 def rig(tmp_path):
     cfg = RuntimeConfig()
     cfg.shield.enabled = False  # the policy's 0.4 m/s as it is
-    r = make_rig(tmp_path, cfg, smoother=None)  # the smoother as configured: on
-    r.loop.on_goal(goal_msg(5.0, 0.0))
-    yield r
-    r.close()
+    yield from rig_with_goal(tmp_path, cfg, smoother=None)  # the smoother as configured: on
 
 
 def _cruise(rig, steps: int = 12) -> None:

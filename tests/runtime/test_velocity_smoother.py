@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 
 import pytest
-from helpers.loop_rig import goal_msg, make_rig, odom_msg, scan_msg
+from helpers.loop_rig import goal_msg, make_rig, motor_rev_s, odom_msg, rig_with_goal, scan_msg
 from helpers.onnx_policy import action_index, default_metadata, write_policy
 
 from hdlrm.runtime.config import RuntimeConfig, config_from_dict, load_config
@@ -99,20 +99,14 @@ def test_config_defaults_ranges_and_the_robot_as_ceiling():
 
 
 # --- in the control loop -----------------------------------------------------------------------------------
-def _rev_s(v: float) -> float:
-    """Left wheel motor rev/s for linear velocity v (m/s) with the bundled robot."""
-    r = RuntimeConfig().robot
-    return v / (2 * math.pi * r.wheel_radius_m) * r.gear_ratio
+_rev_s = motor_rev_s
 
 
 @pytest.fixture
 def rig(tmp_path):
     cfg = RuntimeConfig()
     cfg.shield.enabled = False  # the policy's choice as it is: these tests are about what follows it
-    r = make_rig(tmp_path, cfg, smoother=None)  # as configured: on, the default
-    r.loop.on_goal(goal_msg(5.0, 0.0))
-    yield r
-    r.close()
+    yield from rig_with_goal(tmp_path, cfg, smoother=None)  # as configured: on, the default
 
 
 def _ramp_to_cruise(rig) -> None:

@@ -220,6 +220,8 @@ class SimGuidance:
         #: per env: the path's cost-to-go from its sub-goal to the goal, in metres (0 = no path / at the goal)
         self.beyond = np.zeros(n_envs)
         self._held_beyond = np.zeros(n_envs)
+        #: per env: the point the learned policy's state was last built toward (apply(); _state_goal)
+        self.state_goal = np.zeros((n_envs, 2))
         self.no_path = 0  # steps on which an env's planner had no path (it was given the goal itself)
         #: online: steps of an episode before its first guidance tick (the env is given the goal itself, as the
         #: runtime's loop before its first sub-goal); not in no_path, which counts only planner failures

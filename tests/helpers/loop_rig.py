@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -135,9 +136,15 @@ def rig_with_goal(tmp_path, cfg: RuntimeConfig | None = None, **kw) -> Iterator[
     """The body of the tests' common ``rig`` fixture: a rig (default, or ``make_rig(tmp_path, cfg, **kw)``)
     with a goal 5 m ahead, closed after."""
     r = make_rig(tmp_path, cfg, **kw)
-    r.loop.on_goal(goal_msg(5.0, 0.0))
-    yield r
-    r.close()
+    try:  # closed even when the test fails (goal_rig throws the failure in here)
+        r.loop.on_goal(goal_msg(5.0, 0.0))
+        yield r
+    finally:
+        r.close()
+
+
+#: ``with goal_rig(tmp_path, cfg, **kw) as r:`` -- rig_with_goal for a test that builds its own config
+goal_rig = contextmanager(rig_with_goal)
 
 
 def motor_rev_s(v: float) -> float:

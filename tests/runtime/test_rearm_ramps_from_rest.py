@@ -9,7 +9,7 @@ smoother from rest. An estop release already ramped from rest (the estop is a st
 from __future__ import annotations
 
 import pytest
-from helpers.loop_rig import goal_msg, make_rig, motor_rev_s, rig_with_goal
+from helpers.loop_rig import goal_rig, motor_rev_s, rig_with_goal
 
 from hdlrm.runtime.config import RuntimeConfig
 from hdlrm.runtime.drivers.odrive import cansimple as od
@@ -97,9 +97,7 @@ def test_cleared_axis_error_rearm_resumes_through_the_smoother(tmp_path):
     cfg = RuntimeConfig()
     cfg.shield.enabled = False
     cfg.safety.stop_on_axis_error = False
-    r = make_rig(tmp_path, cfg, smoother=None)
-    try:
-        r.loop.on_goal(goal_msg(5.0, 0.0))
+    with goal_rig(tmp_path, cfg, smoother=None) as r:
         _cruise(r, steps=6)
         marks = {n: len(r.nodes.axes[n].log) for n in (0, 1)}
         r.nodes.axes[0].error = od.AxisError.WATCHDOG_TIMER_EXPIRED  # the axis faults (IDLE with an error)
@@ -120,8 +118,6 @@ def test_cleared_axis_error_rearm_resumes_through_the_smoother(tmp_path):
             # the error phase's setpoints (still 0.4 on the wire) precede the re-arm's zero
             sp = _setpoints(r, n, marks[n])
             _assert_ramps_from_rest(sp[sp.index(0.0):])
-    finally:
-        r.close()
 
 
 @pytest.mark.parametrize("mode", ["odrive", "zero"])
@@ -129,9 +125,7 @@ def test_estop_release_ramps_from_rest(tmp_path, mode):
     cfg = RuntimeConfig()
     cfg.shield.enabled = False
     cfg.safety.estop_mode = mode
-    r = make_rig(tmp_path, cfg, smoother=None)
-    try:
-        r.loop.on_goal(goal_msg(5.0, 0.0))
+    with goal_rig(tmp_path, cfg, smoother=None) as r:
         _cruise(r, steps=5)
         r.loop.on_estop(b"\x00\x01\x00\x00\x01")
         r.step(STEP)
@@ -144,5 +138,3 @@ def test_estop_release_ramps_from_rest(tmp_path, mode):
         for n in (0, 1):
             sp = _setpoints(r, n, marks[n])
             _assert_ramps_from_rest([0.0, *sp] if mode == "zero" else sp)
-    finally:
-        r.close()

@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 
 import pytest
-from helpers.loop_rig import goal_msg, make_rig, motor_rev_s, odom_msg, rig_with_goal, scan_msg
+from helpers.loop_rig import goal_rig, motor_rev_s, odom_msg, rig_with_goal, scan_msg
 from helpers.onnx_policy import action_index, default_metadata, write_policy
 
 from hdlrm.runtime.config import RuntimeConfig, config_from_dict, load_config
@@ -140,9 +140,7 @@ def test_estop_goes_to_zero_at_once(tmp_path, mode):
     cfg = RuntimeConfig()
     cfg.shield.enabled = False
     cfg.safety.estop_mode = mode
-    r = make_rig(tmp_path, cfg, smoother=None)
-    try:
-        r.loop.on_goal(goal_msg(5.0, 0.0))
+    with goal_rig(tmp_path, cfg, smoother=None) as r:
         _ramp_to_cruise(r)
         marks = len(r.nodes.axes[0].log)
         r.loop.on_estop(b"\x00\x01\x00\x00\x01")
@@ -159,8 +157,6 @@ def test_estop_goes_to_zero_at_once(tmp_path, mode):
         # released: ramps up again from rest, not from the 0.4 before the estop
         r.loop.on_estop(b"\x00\x01\x00\x00\x00")
         assert r.step(0.1).v == pytest.approx(0.1)
-    finally:
-        r.close()
 
 
 def test_stale_odometry_stops_at_once(rig):
@@ -210,16 +206,12 @@ def test_disabled_sends_the_policy_command_at_once(tmp_path):
     cfg = RuntimeConfig()
     cfg.shield.enabled = False
     cfg.smoother.enabled = False
-    r = make_rig(tmp_path, cfg, smoother=None)
-    try:
-        r.loop.on_goal(goal_msg(5.0, 0.0))
+    with goal_rig(tmp_path, cfg, smoother=None) as r:
         res = r.step(0.1)
         assert res.v == 0.4 and not res.smoothed
         assert r.loop.status()["smoother"] == {
             "enabled": False, "max_linear_accel_m_s2": 1.0, "max_angular_accel_rad_s2": 3.0,
             "limit_deceleration": True, "limited": False, "limited_cycles": 0, "bypassed_stops": 0}
-    finally:
-        r.close()
 
 
 def test_odometry_does_not_feed_the_smoother(rig):

@@ -51,6 +51,11 @@ class ZenohConfig:
     namespace: str = ""
     #: ROS_DOMAIN_ID, used by the rmw_zenoh key style only.
     domain_id: int = _ranged(0, 0, 232)
+    #: rmw_zenoh key style only: also accept samples whose key carries ROS 2 Humble's literal type hash
+    #: "TypeHashNotSupported" (Humble has no REP 2011 hashes), e.g. an estop from a Humble node. Any other
+    #: RIHS01 hash (another message definition) is still refused and counted; the DDS type name, the
+    #: 33-byte attachment and the strict CDR decode are then the only checks on a Humble sample.
+    accept_humble_type_hash: bool = False
 
 
 @dataclass
@@ -254,6 +259,11 @@ class ShieldConfig:
     #: other people or objects; it cost 1.4 points of SR in structured and put maze's CR above DWA's
     #: (docs/shield.md).
     foreground_only: bool = False
+    #: How actions are checked against predicted people: "hold" (the action held for ttc_moving_min_s keeps
+    #: clear of them), "passive" (the action for one control step, then a full brake, keeps clear of them
+    #: while the robot still moves: only the robot at rest may be reached) or "hold_then_passive" ("passive"
+    #: only in cycles where "hold" leaves no driving action). docs/shield.md, "Passive safety".
+    moving_rule: str = "hold"
 
 
 @dataclass
@@ -425,6 +435,7 @@ class RuntimeConfig:
         check_release_sources("safety.estop_release_sources", s.estop_release_sources)
         sh = self.shield
         _choice("shield.fallback", sh.fallback, ("least_bad", "max_clearance", "brake_turn"))
+        _choice("shield.moving_rule", sh.moving_rule, ("hold", "passive", "hold_then_passive"))
         if max(sh.ttc_min_s, sh.ttc_moving_min_s) > sh.horizon_s:
             raise ConfigError(f"shield.ttc_min_s / ttc_moving_min_s must not exceed shield.horizon_s ({sh.horizon_s})")
         if sh.min_speed_mps >= sh.max_speed_mps:

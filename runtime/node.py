@@ -50,6 +50,7 @@ class ZenohRuntime:
             key_style=cast(KeyStyle, z.key_style),  # checked by RuntimeConfig.validate
             namespace=z.namespace,
             domain_id=z.domain_id,
+            accept_humble_hash=z.accept_humble_type_hash,
             config=zconf,
         )
         # the driver named by [motors] driver, through the hdlrm.motor_drivers registry

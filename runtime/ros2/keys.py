@@ -8,7 +8,9 @@ Two styles (docs/wire-format.md has the full table):
   ``<domain_id>/[ns/]topic/<DDS type name>/<RIHS01 type hash>``, and every sample carries a 33-byte
   attachment (:class:`Attachment`). The transport subscribes with ``*`` in place of the type and hash so
   that a sample of another definition (or Humble's ``TypeHashNotSupported``) reaches it, and then refuses
-  and counts it (``ZenohTransport(any_hash=True)`` accepts any hash); see ``Subscription._check_rmw``.
+  and counts it; see ``Subscription._check_rmw``. ``ZenohTransport(accept_humble_hash=True)`` (the
+  runtime's ``zenoh.accept_humble_type_hash``) also accepts :data:`HUMBLE_TYPE_HASH`, and
+  ``ZenohTransport(any_hash=True)`` accepts any hash.
 """
 
 from __future__ import annotations
@@ -26,6 +28,10 @@ from hdlrm.runtime.ros2.messages import Message
 
 KeyStyle = Literal["bridge", "rmw_zenoh"]
 KEY_STYLES: tuple[str, ...] = ("bridge", "rmw_zenoh")
+
+#: The type-hash key chunk of ROS 2 Humble's rmw_zenoh_cpp: Humble predates REP 2011 type hashes, so its
+#: keys carry this literal where Jazzy and later put ``RIHS01_<sha256>``.
+HUMBLE_TYPE_HASH = "TypeHashNotSupported"
 
 # ROS 2 name tokens: alphanumerics and '_', not starting with a digit (design.ros2.org topic names).
 _TOKEN = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")

@@ -27,6 +27,7 @@ import zenoh
 
 from hdlrm.runtime.contract.errors import ConfigError, TransportError, describe, one_line
 from hdlrm.runtime.ros2.keys import (
+    HUMBLE_TYPE_HASH,
     Attachment,
     AttachmentError,
     AttachmentSource,
@@ -273,15 +274,22 @@ class Subscription(Generic[M]):
 
     def _check_rmw(self, sample: zenoh.Sample) -> Attachment | str:
         """rmw_zenoh style: the sample's attachment, or why the sample is refused. The key's DDS type name
-        must be ours and its type hash our RIHS01 hash (unless the transport has ``any_hash``): a sample
-        of another definition would decode into garbage or be a spoof. rmw_zenoh_cpp attaches the 33-byte
-        sequence/timestamp/GID record to every sample, so a sample without one did not come from it."""
+        must be ours and its type hash our RIHS01 hash: a sample of another definition would decode into
+        garbage or be a spoof. The transport's ``accept_humble_hash`` also lets Humble's hash-less
+        ``TypeHashNotSupported`` through (any *other* hash is still refused); ``any_hash`` lets every hash
+        through. rmw_zenoh_cpp attaches the 33-byte sequence/timestamp/GID record to every sample, so a
+        sample without one did not come from it."""
         key = str(sample.key_expr)
         parts = key.rsplit("/", 2)
         if len(parts) != 3 or parts[1] != self.msg_cls.DDS_TYPE:
             return f"type {parts[-2] if len(parts) == 3 else key!r}, expected {self.msg_cls.DDS_TYPE}"
-        if not self._t.any_hash and parts[2] != self.msg_cls.TYPE_HASH:
-            return f"type hash {parts[2][:80]}, expected {self.msg_cls.TYPE_HASH}"
+        type_hash = parts[2]
+        if type_hash != self.msg_cls.TYPE_HASH and not self._t.any_hash:
+            if type_hash != HUMBLE_TYPE_HASH:
+                return f"type hash {type_hash[:80]}, expected {self.msg_cls.TYPE_HASH}"
+            if not self._t.accept_humble_hash:
+                return (f"type hash {HUMBLE_TYPE_HASH} (a ROS 2 Humble publisher; refused unless "
+                        f"zenoh.accept_humble_type_hash), expected {self.msg_cls.TYPE_HASH}")
         raw = sample.attachment
         if raw is None:
             return "no rmw_zenoh attachment"
@@ -427,11 +435,15 @@ class ZenohTransport:
         config: zenoh.Config | None = None,
         config_file: str | None = None,
         any_hash: bool = False,
+        accept_humble_hash: bool = False,
         node_name: str = "hdlrm_runtime",
         announce: bool | None = None,
     ) -> None:
         """``any_hash``: rmw_zenoh style, accept any type hash in the key (e.g. Humble's
         ``TypeHashNotSupported``); off by default: only our RIHS01 hash and a well-formed attachment pass.
+        ``accept_humble_hash``: rmw_zenoh style, accept Humble's literal ``TypeHashNotSupported`` as well as
+        our RIHS01 hash, and still refuse (and count) any other RIHS01 hash, i.e. another message
+        definition; the DDS type name and attachment checks are unchanged. Off by default.
         ``announce``: declare rmw_zenoh liveliness tokens (a node ``node_name`` and one per publisher /
         subscription) so ROS 2 graph tools list them; default: on in rmw_zenoh style, off in bridge style."""
         if key_style not in ("bridge", "rmw_zenoh"):
@@ -440,6 +452,7 @@ class ZenohTransport:
         self.namespace = namespace
         self.domain_id = int(domain_id)
         self.any_hash = any_hash
+        self.accept_humble_hash = accept_humble_hash
         if config is None:
             config = make_zenoh_config(connect, listen, multicast, config_file=config_file or None)
         self._config = config

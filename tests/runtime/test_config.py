@@ -73,6 +73,20 @@ def test_bad_values(data, needle):
     assert needle in str(ei.value) and "\n" not in str(ei.value)
 
 
+def test_accept_humble_type_hash_defaults_false_parses_and_refuses_non_bools(tmp_path):
+    assert RuntimeConfig().zenoh.accept_humble_type_hash is False
+    assert load_config(DEPLOY).zenoh.accept_humble_type_hash is False
+    assert config_from_dict({"zenoh": {"accept_humble_type_hash": True}}).zenoh.accept_humble_type_hash is True
+    (tmp_path / "humble.toml").write_text('[zenoh]\nkey_style = "rmw_zenoh"\naccept_humble_type_hash = true\n')
+    assert load_config(tmp_path / "humble.toml").zenoh.accept_humble_type_hash is True
+    assert load_config(None, ["zenoh.accept_humble_type_hash=true"]).zenoh.accept_humble_type_hash is True
+    for bad in ("true", 1, 0, "yes"):
+        with pytest.raises(ConfigError) as ei:
+            config_from_dict({"zenoh": {"accept_humble_type_hash": bad}})
+        msg = str(ei.value)
+        assert "zenoh.accept_humble_type_hash must be true or false" in msg and "\n" not in msg
+
+
 def test_file_errors(tmp_path):
     with pytest.raises(ConfigError, match="not found"):
         load_config(tmp_path / "missing.toml")

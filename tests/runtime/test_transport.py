@@ -166,6 +166,48 @@ def test_rmw_subscriber_accepts_other_type_hash_only_with_any_hash() -> None:
         assert all(r.msg.data is True for r in got)
 
 
+@pytest.mark.parametrize("accept_humble", [False, True])
+def test_rmw_subscriber_accepts_humble_type_hash_only_with_accept_humble_hash(accept_humble: bool) -> None:
+    """Humble's literal TypeHashNotSupported passes only with accept_humble_hash, and then still needs the
+    attachment; a different RIHS01 hash (another definition of the type) is refused and counted either way."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    att = Attachment(1, 0, b"\x01" * 16).encode()
+    good = f"5/estop/{m.Bool.DDS_TYPE}/{m.Bool.TYPE_HASH}"
+    humble = f"5/estop/{m.Bool.DDS_TYPE}/TypeHashNotSupported"
+    other = f"5/estop/{m.Bool.DDS_TYPE}/RIHS01_" + "0" * 64
+    with ZenohTransport(listen=[ep], key_style="rmw_zenoh", domain_id=5, accept_humble_hash=accept_humble) as a, \
+            zenoh.open(make_zenoh_config([ep], [])) as raw:
+        got: list[Received[m.Bool]] = []
+        a.subscribe_latest("estop", m.Bool, got.append)
+        # the link is up once a good sample (false) gets through
+        assert wait_until(lambda: (raw.put(good, m.Bool(False).encode(), attachment=att), bool(got))[1])
+        true = m.Bool(True).encode()
+        raw.put(humble, true)  # Humble hash, no attachment: refused either way
+        raw.put(other, true, attachment=att)  # another definition's hash: refused either way
+        raw.put(humble, true, attachment=att)  # a well-formed Humble sample
+        raw.put(good, true, attachment=att)  # marker: delivered after the three above
+        assert wait_until(lambda: any(r.key == good and r.msg.data for r in got))
+
+        def seen() -> int:
+            return len(got) + sum(a.stats.snapshot()["wire_mismatches"].values())
+
+        settle(seen)
+        snap = a.stats.snapshot()
+        from_humble = [r for r in got if r.key == humble]
+        assert {r.key for r in got} <= {good, humble}
+        assert snap["decode_failures"] == {}
+        if accept_humble:
+            assert len(from_humble) == 1 and from_humble[0].msg.data is True
+            assert from_humble[0].attachment == Attachment.decode(att)
+            assert snap["wire_mismatches"] == {"estop": 2}  # no attachment, other hash
+            assert "RIHS01_" + "0" * 64 in snap["last_wire_mismatch"]["estop"]
+        else:
+            assert from_humble == []
+            assert snap["wire_mismatches"] == {"estop": 3}
+            last = snap["last_wire_mismatch"]["estop"]
+            assert "TypeHashNotSupported" in last and "accept_humble_type_hash" in last
+
+
 def test_namespaces_isolate() -> None:
     ep = f"tcp/127.0.0.1:{free_port()}"
     with ZenohTransport(listen=[ep], namespace="r1") as a, ZenohTransport(connect=[ep], namespace="r2") as b, \

@@ -63,6 +63,14 @@ from hdlrm.runtime.policies.base import Action
 #: What to do when no action is admissible (ShieldParams.fallback).
 FALLBACKS = ("least_bad", "max_clearance", "brake_turn")
 
+#: How actions are checked against predicted moving obstacles (ShieldParams.moving_rule):
+#: ``"hold"``: the action held over ``ttc_moving_min_s`` keeps clear of the predicted discs;
+#: ``"passive"``: the action taken for one step and then a full brake keeps clear of them while the robot is
+#: still moving (passive safety: a contact may only happen with the robot at rest);
+#: ``"hold_then_passive"``: ``"hold"``, and ``"passive"`` in the cycles where ``"hold"`` leaves no action that
+#: drives (v != 0).
+MOVING_RULES = ("hold", "passive", "hold_then_passive")
+
 #: m: fallback "max_clearance" treats rollouts whose smallest clearance is this close to the best one as equal
 #: (the policy's Q then picks among them): below the LiDAR's noise, so noise does not decide.
 CLEARANCE_TIE_M = 0.002
@@ -104,6 +112,7 @@ class ShieldParams:
     confirm_cycles: int = 2
     escape: bool = True
     foreground_only: bool = False
+    moving_rule: str = "hold"
 
     def __post_init__(self) -> None:
         checks = (
@@ -125,6 +134,7 @@ class ShieldParams:
             ("fallback", self.fallback in FALLBACKS),
             ("min_segment_sectors", self.min_segment_sectors >= 1),
             ("confirm_cycles", self.confirm_cycles >= 1),
+            ("moving_rule", self.moving_rule in MOVING_RULES),
         )
         for name, ok in checks:
             if not ok:
@@ -188,6 +198,11 @@ class SafetyShield:
         self._xx = np.empty((2, n_t * n_a))
         self._norm2 = np.empty(n_t * n_a)  # |X|^2
         self._traj = np.empty((n_t, n_a), complex)  # the same points as x + iy, for the moving discs
+        # passive rollouts (moving_rule): the first step as in the hold rollout, then speed and yaw rate fall to
+        # zero at the acceleration limits: |vw_k| = max(|vw_0| - limit (t_k - t_0), 0)
+        self._brake_drop = np.stack([p.accel_max_mps2 * (self._tcol - self.dt),
+                                     p.alpha_max_radps2 * (self._tcol - self.dt)])  # (2, T, 1)
+        self._drives = self.actions[:, 0] != 0.0
         self.reach = p.robot_radius_m + p.margin_m + float(np.abs(self.actions[:, 0]).max()) * p.horizon_s + 0.05
         self.track_range = self.reach + p.max_speed_mps * p.horizon_s
         self._v_table_max = float(np.abs(self.actions[:, 0]).max())
@@ -412,14 +427,44 @@ class SafetyShield:
                 dm -= (mrad + p.robot_radius_m + thr_k)[:, None, None]
                 # people keep coming after the robot stops: they are checked over the longer ttc_moving_min_s
                 mviol = np.minimum.reduce(dm, axis=0) < 0.0
-                if self._k_moving:
-                    ok &= ~np.logical_or.reduce(mviol[: self._k_moving], axis=0)
+                hold_ok = ~np.logical_or.reduce(mviol[: self._k_moving], axis=0) if self._k_moving else None
+                if p.moving_rule == "hold":
+                    if hold_ok is not None:
+                        ok &= hold_ok
+                elif p.moving_rule == "passive" or hold_ok is None or not (ok & hold_ok & self._drives).any():
+                    ok &= self._passive_ok(mz, mvel, mrad + p.robot_radius_m + thr_k)
+                else:
+                    ok &= hold_ok
         self._last_rows, self._last_reach2, self._last_mviol = g.point_rows, reach_s2, mviol
         self._last_rf, self._last_geom = rf, g
         self._last_discs = (mz, mvel, mrad) if mviol is not None else None
         self._steps_clear = None
         self._min_clearance = None
         return ok, n_moving
+
+    def _passive_ok(self, mz: np.ndarray, mvel: np.ndarray, reach: np.ndarray) -> np.ndarray:
+        """(A,) the actions that keep clear of the moving discs (centre mz, velocity mvel, violation distance
+        ``reach`` (K,)) while the robot still moves, when taken for one step and then braked at the limits.
+        A disc that reaches the robot after it stands still does not count: the robot cannot be at fault there,
+        and a person who sees it goes round (passive safety; moving_rule "passive")."""
+        vw1 = self._vw[:, :1, :]  # (2, 1, A): the first step, as in the hold rollout
+        vwb = np.abs(vw1) - self._brake_drop  # (2, T, A)
+        np.maximum(vwb, 0.0, out=vwb)
+        vwb *= np.sign(vw1)
+        heading = self._heading_sum @ vwb[1]
+        cs = np.empty_like(vwb)
+        np.cos(heading, out=cs[0])
+        np.sin(heading, out=cs[1])
+        cs *= vwb[0]
+        xy = self._position_sum @ cs  # (2, T, A)
+        mpos = mvel[:, None] * self.t
+        mpos += mz[:, None]  # (K, T)
+        dm = np.abs((xy[0] + 1j * xy[1]) - mpos[:, :, None])
+        dm -= reach[:, None, None]
+        viol = np.minimum.reduce(dm, axis=0) < 0.0  # (T, A)
+        viol &= vwb[0] != 0.0  # only while the robot moves in that step
+        ok: np.ndarray = ~np.logical_or.reduce(viol, axis=0)
+        return ok
 
     @property
     def steps_clear(self) -> np.ndarray:

@@ -238,3 +238,45 @@ def test_one_point_already_too_close_does_not_relax_the_check_against_the_others
     fast_ahead = [i for i, (v, w) in enumerate(ACTIONS) if v >= 0.6 and w == 0.0]
     assert fast_ahead and not ok_side[fast_ahead].any()
     assert not ok_side.any()
+
+
+def head_on(rule: str, gap0: float, closing: float = 1.0, v0: float = 0.6) -> np.ndarray:
+    """Admissible mask after four cycles of a person walking head-on at ``closing`` m/s toward a robot that
+    drives at v0 (odometry frame: the robot advances v0 * 0.1 per cycle)."""
+    sh = SafetyShield(ACTIONS, ShieldParams(moving_rule=rule))
+    ok = np.zeros(len(ACTIONS), bool)
+    for k in range(4):
+        x_robot = v0 * 0.1 * k
+        x_person = gap0 - closing * 0.1 * k
+        ok, moving = sh.admissible(disc_ranges(x_person - x_robot, 0.0, 0.25), -math.pi, INC, v0, 0.0,
+                                   (x_robot, 0.0, 0.0), 0.1 * k)
+    assert moving == 1
+    return ok
+
+
+def forward(ok: np.ndarray) -> list[float]:
+    return [v for (v, w), good in zip(ACTIONS, ok, strict=True) if good and w == 0.0 and v > 0]
+
+
+def test_passive_moving_rule_lets_the_robot_advance_while_it_can_still_stop_before_a_person() -> None:
+    """A person 1.5 m ahead (after four cycles from 2.0 m) walking at the robot: holding any forward speed
+    for ttc_moving_min_s meets them ("hold" allows no forward action), but a step forward and a brake stops
+    the robot before they arrive ("passive": slow forward speeds stay allowed, fast ones do not). Closer,
+    every forward action would still be moving at contact: none is allowed under either rule."""
+    assert forward(head_on("hold", 2.0)) == []
+    assert forward(head_on("passive", 2.0)) == [0.2, 0.4]
+    assert forward(head_on("hold_then_passive", 2.0)) == [0.2, 0.4]  # hold left nothing that drives
+    for rule in ("hold", "passive", "hold_then_passive"):
+        assert forward(head_on(rule, 1.8)) == []
+
+
+def test_hold_then_passive_is_hold_while_hold_leaves_a_driving_action() -> None:
+    hold = head_on("hold", 2.4)
+    assert forward(hold) == [0.2]  # farther away, hold keeps the slowest forward speed
+    assert (head_on("hold_then_passive", 2.4) == hold).all()
+    assert forward(head_on("passive", 2.4)) == [0.2, 0.4, 0.6, 0.8]
+
+
+def test_moving_rule_is_validated() -> None:
+    with pytest.raises(ValueError, match="moving_rule"):
+        ShieldParams(moving_rule="hope")

@@ -264,6 +264,10 @@ class ShieldConfig:
     #: while the robot still moves: only the robot at rest may be reached) or "hold_then_passive" ("passive"
     #: only in cycles where "hold" leaves no driving action). docs/shield.md, "Passive safety".
     moving_rule: str = "hold"
+    #: m, >= 0: the margin kept to tracked people (their predicted discs and their scan points), at most
+    #: margin_m; margin_m for everything else. A person who sees the robot steps aside, so passing closer is
+    #: what a flow of people in a narrow corridor allows (docs/shield.md, "A margin for people").
+    moving_margin_m: float = 0.15
 
 
 @dataclass
@@ -436,6 +440,8 @@ class RuntimeConfig:
         sh = self.shield
         _choice("shield.fallback", sh.fallback, ("least_bad", "max_clearance", "brake_turn"))
         _choice("shield.moving_rule", sh.moving_rule, ("hold", "passive", "hold_then_passive"))
+        if sh.moving_margin_m < 0:
+            raise ConfigError(f"shield.moving_margin_m must be >= 0, got {sh.moving_margin_m}")
         if max(sh.ttc_min_s, sh.ttc_moving_min_s) > sh.horizon_s:
             raise ConfigError(f"shield.ttc_min_s / ttc_moving_min_s must not exceed shield.horizon_s ({sh.horizon_s})")
         if sh.min_speed_mps >= sh.max_speed_mps:

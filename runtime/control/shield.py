@@ -113,6 +113,7 @@ class ShieldParams:
     escape: bool = True
     foreground_only: bool = False
     moving_rule: str = "hold"
+    moving_margin_m: float = 0.15
 
     def __post_init__(self) -> None:
         checks = (
@@ -135,6 +136,7 @@ class ShieldParams:
             ("min_segment_sectors", self.min_segment_sectors >= 1),
             ("confirm_cycles", self.confirm_cycles >= 1),
             ("moving_rule", self.moving_rule in MOVING_RULES),
+            ("moving_margin_m", self.moving_margin_m >= 0),
         )
         for name, ok in checks:
             if not ok:
@@ -203,6 +205,7 @@ class SafetyShield:
         self._brake_drop = np.stack([p.accel_max_mps2 * (self._tcol - self.dt),
                                      p.alpha_max_radps2 * (self._tcol - self.dt)])  # (2, T, 1)
         self._drives = self.actions[:, 0] != 0.0
+        self._moving_margin = min(p.moving_margin_m, p.margin_m)  # the margin to tracked people, at most margin_m
         self.reach = p.robot_radius_m + p.margin_m + float(np.abs(self.actions[:, 0]).max()) * p.horizon_s + 0.05
         self.track_range = self.reach + p.max_speed_mps * p.horizon_s
         self._v_table_max = float(np.abs(self.actions[:, 0]).max())
@@ -384,7 +387,10 @@ class SafetyShield:
             # closer; moving away is allowed). Per point, so one point already too close (or an invalid beam
             # the loop turned into a point at range_min) does not relax the check against every other point.
             # Folded into the last column, compared squared: |x - p|^2 - reach_i^2 < 0.
-            reach_i = np.minimum(rf - 0.01, reach_s)
+            if n_moving and self._moving_margin < p.margin_m:  # tracked people's points: their own margin
+                reach_i = np.minimum(rf - 0.01, np.where(mask, self._moving_margin + p.robot_radius_m, reach_s))
+            else:
+                reach_i = np.minimum(rf - 0.01, reach_s)
             reach2_i = np.where(reach_i > 0, reach_i * reach_i, -1.0)  # <= 0: no distance can be below it
             np.multiply(rf, rf, out=rows[:, 2])
             rows[:, 2] -= reach2_i
@@ -423,7 +429,7 @@ class SafetyShield:
                 dm = np.abs(traj - mpos[:, :, None])
                 # each disc's own threshold: the margin, or its present clearance - 1 cm when already closer
                 thr_k = (gap if keep.all() else gap[keep]) - (p.robot_radius_m + 0.01)
-                np.minimum(thr_k, p.margin_m, out=thr_k)
+                np.minimum(thr_k, self._moving_margin, out=thr_k)
                 dm -= (mrad + p.robot_radius_m + thr_k)[:, None, None]
                 # people keep coming after the robot stops: they are checked over the longer ttc_moving_min_s
                 mviol = np.minimum.reduce(dm, axis=0) < 0.0

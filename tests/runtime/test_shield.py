@@ -280,3 +280,28 @@ def test_hold_then_passive_is_hold_while_hold_leaves_a_driving_action() -> None:
 def test_moving_rule_is_validated() -> None:
     with pytest.raises(ValueError, match="moving_rule"):
         ShieldParams(moving_rule="hope")
+
+
+def test_moving_margin_applies_to_tracked_people_only() -> None:
+    """A person walking toward the robot 0.55 m to the side of its path: the robot's 0.6 m/s pass is
+    refused with the 0.15 m margin and allowed with a 5 cm one for people; a wall keeps margin_m."""
+    def passing(moving_margin: float) -> list[float]:
+        sh = SafetyShield(ACTIONS, ShieldParams(moving_margin_m=moving_margin))
+        ok = np.zeros(len(ACTIONS), bool)
+        for k in range(4):
+            x_robot, x_person = 0.06 * k, 2.4 - 0.1 * k
+            ok, moving = sh.admissible(disc_ranges(x_person - x_robot, 0.55, 0.25), -math.pi, INC, 0.6, 0.0,
+                                       (x_robot, 0.0, 0.0), 0.1 * k)
+        assert moving == 1
+        return forward(ok)
+
+    assert passing(0.15) == [0.2, 0.4]
+    assert passing(0.05) == [0.2, 0.4, 0.6]
+    wall = wall_ahead(0.5)
+    strict = SafetyShield(ACTIONS, ShieldParams(track_moving=False))
+    loose = SafetyShield(ACTIONS, ShieldParams(track_moving=False, moving_margin_m=0.0))
+    ok_strict, _ = strict.admissible(wall, -math.pi, INC, 0.6, 0.0)
+    ok_loose, _ = loose.admissible(wall, -math.pi, INC, 0.6, 0.0)
+    assert not ok_strict.all() and (ok_strict == ok_loose).all()
+    with pytest.raises(ValueError, match="moving_margin_m"):
+        ShieldParams(moving_margin_m=-0.1)

@@ -262,12 +262,14 @@ class ShieldConfig:
     #: How actions are checked against predicted people: "hold" (the action held for ttc_moving_min_s keeps
     #: clear of them), "passive" (the action for one control step, then a full brake, keeps clear of them
     #: while the robot still moves: only the robot at rest may be reached) or "hold_then_passive" ("passive"
-    #: only in cycles where "hold" leaves no driving action). docs/shield.md, "Passive safety".
+    #: only in cycles where "hold" leaves no driving action); "passive" needs horizon_s >= one control step +
+    #: a stop from the model's top speed at accel_max_mps2 (checked at start). docs/shield.md, "Passive safety".
     moving_rule: str = "hold"
-    #: m, >= 0: the margin kept to tracked people (their predicted discs and their scan points), at most
-    #: margin_m; margin_m for everything else. A person who sees the robot steps aside, so passing closer is
-    #: what a flow of people in a narrow corridor allows (docs/shield.md, "A margin for people").
-    moving_margin_m: float = 0.15
+    #: range [0, 1]: the margin kept to tracked people (their predicted discs and their scan points) is this
+    #: x margin_m; everything else keeps margin_m. Below 1 the robot may pass people closer (a person who sees
+    #: it steps aside), and also whatever the tracker wrongly takes for a person (docs/shield.md, "A margin
+    #: for people", measured: no gain).
+    moving_margin_scale: float = 1.0
 
 
 @dataclass
@@ -440,8 +442,8 @@ class RuntimeConfig:
         sh = self.shield
         _choice("shield.fallback", sh.fallback, ("least_bad", "max_clearance", "brake_turn"))
         _choice("shield.moving_rule", sh.moving_rule, ("hold", "passive", "hold_then_passive"))
-        if sh.moving_margin_m < 0:
-            raise ConfigError(f"shield.moving_margin_m must be >= 0, got {sh.moving_margin_m}")
+        if not 0.0 <= sh.moving_margin_scale <= 1.0:
+            raise ConfigError(f"shield.moving_margin_scale must lie in [0, 1], got {sh.moving_margin_scale}")
         if max(sh.ttc_min_s, sh.ttc_moving_min_s) > sh.horizon_s:
             raise ConfigError(f"shield.ttc_min_s / ttc_moving_min_s must not exceed shield.horizon_s ({sh.horizon_s})")
         if sh.min_speed_mps >= sh.max_speed_mps:

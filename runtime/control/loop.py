@@ -24,7 +24,7 @@ from typing import Any, TypeVar, cast
 import numpy as np
 
 from hdlrm.runtime.config import RuntimeConfig, command_interval, control_period
-from hdlrm.runtime.contract.errors import describe, one_line
+from hdlrm.runtime.contract.errors import ConfigError, describe, one_line
 from hdlrm.runtime.contract.observation import (
     InvalidBinFill,
     ScanBinner,
@@ -129,7 +129,10 @@ class ControlLoop:
         #: replaced by the best admissible action); planners without Q-values are used as they are.
         self.shield: ShieldedPolicy | None = None
         if cfg.shield.enabled and hasattr(policy, "q_values"):
-            self.shield = ShieldedPolicy(cast(QPolicy, policy), params_from_config(cfg.shield))
+            try:
+                self.shield = ShieldedPolicy(cast(QPolicy, policy), params_from_config(cfg.shield))
+            except ValueError as e:  # a [shield] setting that does not fit the model's action table
+                raise ConfigError(f"[shield] with this model: {e}") from e
             self.policy = self.shield
         self.wall_clock = wall_clock
         self.meta = policy.meta

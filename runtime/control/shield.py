@@ -113,7 +113,7 @@ class ShieldParams:
     escape: bool = True
     foreground_only: bool = False
     moving_rule: str = "hold"
-    moving_margin_m: float = 0.15
+    moving_margin_scale: float = 1.0
 
     def __post_init__(self) -> None:
         checks = (
@@ -136,7 +136,7 @@ class ShieldParams:
             ("min_segment_sectors", self.min_segment_sectors >= 1),
             ("confirm_cycles", self.confirm_cycles >= 1),
             ("moving_rule", self.moving_rule in MOVING_RULES),
-            ("moving_margin_m", self.moving_margin_m >= 0),
+            ("moving_margin_scale", 0 <= self.moving_margin_scale <= 1),
         )
         for name, ok in checks:
             if not ok:
@@ -205,10 +205,15 @@ class SafetyShield:
         self._brake_drop = np.stack([p.accel_max_mps2 * (self._tcol - self.dt),
                                      p.alpha_max_radps2 * (self._tcol - self.dt)])  # (2, T, 1)
         self._drives = self.actions[:, 0] != 0.0
-        self._moving_margin = min(p.moving_margin_m, p.margin_m)  # the margin to tracked people, at most margin_m
         self.reach = p.robot_radius_m + p.margin_m + float(np.abs(self.actions[:, 0]).max()) * p.horizon_s + 0.05
         self.track_range = self.reach + p.max_speed_mps * p.horizon_s
         self._v_table_max = float(np.abs(self.actions[:, 0]).max())
+        self._moving_margin = p.moving_margin_scale * p.margin_m  # the margin kept to tracked people
+        if p.moving_rule != "hold" and self.dt + self._v_table_max / p.accel_max_mps2 > p.horizon_s + 1e-9:
+            # the passive check must see the brake end inside the horizon, or a robot still moving at its end
+            # would pass for one that stopped
+            raise ValueError(f"shield.moving_rule = {p.moving_rule!r} needs horizon_s >= one step + a stop from "
+                             f"the table's top speed: {self.dt + self._v_table_max / p.accel_max_mps2:.3g} s")
         self.in_place = np.nonzero(self.actions[:, 0] == 0.0)[0]
         self._action_list = [(float(v), float(w)) for v, w in self.actions]
         self._geom: dict[tuple[int, float, float], _ScanLayout] = {}
@@ -433,11 +438,11 @@ class SafetyShield:
                 dm -= (mrad + p.robot_radius_m + thr_k)[:, None, None]
                 # people keep coming after the robot stops: they are checked over the longer ttc_moving_min_s
                 mviol = np.minimum.reduce(dm, axis=0) < 0.0
-                hold_ok = ~np.logical_or.reduce(mviol[: self._k_moving], axis=0) if self._k_moving else None
+                hold_ok = (~np.logical_or.reduce(mviol[: self._k_moving], axis=0) if self._k_moving
+                           else np.ones(n_a, bool))
                 if p.moving_rule == "hold":
-                    if hold_ok is not None:
-                        ok &= hold_ok
-                elif p.moving_rule == "passive" or hold_ok is None or not (ok & hold_ok & self._drives).any():
+                    ok &= hold_ok
+                elif p.moving_rule == "passive" or not (ok & hold_ok & self._drives).any():
                     ok &= self._passive_ok(mz, mvel, mrad + p.robot_radius_m + thr_k)
                 else:
                     ok &= hold_ok
@@ -470,6 +475,8 @@ class SafetyShield:
         viol = np.minimum.reduce(dm, axis=0) < 0.0  # (T, A)
         viol &= vwb[0] != 0.0  # only while the robot moves in that step
         ok: np.ndarray = ~np.logical_or.reduce(viol, axis=0)
+        ok &= vwb[0, -1] == 0.0  # and it must have stopped by the end of the horizon (a measured speed above
+        # the table's can still be braking there)
         return ok
 
     @property

@@ -171,3 +171,20 @@ def test_robot_file_is_relative_to_the_config_and_robot_keys_apply_on_top(tmp_pa
     assert (r.left.node_id, r.right.node_id, r.right.direction) == (4, 5, -1)
     assert r.max_linear_speed_m_s == 0.5 and r.max_angular_speed_rad_s == 1.5
     assert load_config(tmp_path / "conf" / "runtime.toml", ["robot.left.node_id=7"]).robot.left.node_id == 7
+
+
+@pytest.mark.parametrize("override, message", [
+    ("shield.moving_margin_scale=1.5", "moving_margin_scale"),
+    ("shield.moving_margin_scale=-0.1", "moving_margin_scale"),
+    ("shield.moving_margin_scale=nan", "moving_margin_scale"),
+    ('shield.moving_rule="hope"', "moving_rule"),
+])
+def test_shield_people_settings_are_validated(override: str, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        load_config(None, [override])
+
+
+def test_shield_people_settings_parse() -> None:
+    c = load_config(None, ['shield.moving_rule="hold_then_passive"', "shield.moving_margin_scale=0.5"])
+    assert (c.shield.moving_rule, c.shield.moving_margin_scale) == ("hold_then_passive", 0.5)
+    assert (RuntimeConfig().shield.moving_rule, RuntimeConfig().shield.moving_margin_scale) == ("hold", 1.0)

@@ -282,26 +282,55 @@ def test_moving_rule_is_validated() -> None:
         ShieldParams(moving_rule="hope")
 
 
+def wall_right(distance: float) -> np.ndarray:
+    """Ranges of an infinite wall at y = -distance, parallel to the robot's heading (on its right)."""
+    s = np.sin(ANG)
+    with np.errstate(divide="ignore"):
+        r = np.where(s < -1e-6, distance / -s, np.inf)
+    return np.where(r <= 10.0, r, np.inf).astype(np.float32)
+
+
 def test_moving_margin_applies_to_tracked_people_only() -> None:
-    """A person walking toward the robot 0.55 m to the side of its path: the robot's 0.6 m/s pass is
-    refused with the 0.15 m margin and allowed with a 5 cm one for people; a wall keeps margin_m."""
-    def passing(moving_margin: float) -> list[float]:
-        sh = SafetyShield(ACTIONS, ShieldParams(moving_margin_m=moving_margin))
+    """A person walking toward the robot 0.55 m to the left of its path and a wall 0.4 m to its right, in one
+    scan: the straight 0.6 m/s pass beside the person is refused with the full margin and allowed with no
+    margin to people (moving_margin_scale 0), while the turns toward the wall stay refused under both."""
+    def admitted(scale: float) -> set[tuple[float, float]]:
+        sh = SafetyShield(ACTIONS, ShieldParams(moving_margin_scale=scale))
         ok = np.zeros(len(ACTIONS), bool)
         for k in range(4):
             x_robot, x_person = 0.06 * k, 2.4 - 0.1 * k
-            ok, moving = sh.admissible(disc_ranges(x_person - x_robot, 0.55, 0.25), -math.pi, INC, 0.6, 0.0,
-                                       (x_robot, 0.0, 0.0), 0.1 * k)
+            ranges = np.minimum(disc_ranges(x_person - x_robot, 0.55, 0.25), wall_right(0.4))
+            ok, moving = sh.admissible(ranges, -math.pi, INC, 0.6, 0.0, (x_robot, 0.0, 0.0), 0.1 * k)
         assert moving == 1
-        return forward(ok)
+        return {a for a, good in zip(ACTIONS, ok, strict=True) if good}
 
-    assert passing(0.15) == [0.2, 0.4]
-    assert passing(0.05) == [0.2, 0.4, 0.6]
-    wall = wall_ahead(0.5)
-    strict = SafetyShield(ACTIONS, ShieldParams(track_moving=False))
-    loose = SafetyShield(ACTIONS, ShieldParams(track_moving=False, moving_margin_m=0.0))
-    ok_strict, _ = strict.admissible(wall, -math.pi, INC, 0.6, 0.0)
-    ok_loose, _ = loose.admissible(wall, -math.pi, INC, 0.6, 0.0)
-    assert not ok_strict.all() and (ok_strict == ok_loose).all()
-    with pytest.raises(ValueError, match="moving_margin_m"):
-        ShieldParams(moving_margin_m=-0.1)
+    full, none = admitted(1.0), admitted(0.0)
+    assert (0.6, 0.0) not in full and (0.6, 0.0) in none
+    for toward_wall in ((0.4, -0.6), (0.4, -1.2), (0.6, -0.6), (0.6, -1.2)):
+        assert toward_wall not in full and toward_wall not in none
+    assert full <= none
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="moving_margin_scale"):
+            ShieldParams(moving_margin_scale=bad)
+
+
+def test_passive_rule_needs_a_horizon_long_enough_to_stop() -> None:
+    """One step and a stop from 0.8 m/s at 0.5 m/s^2 take 1.7 s, beyond the 1 s horizon: a passive check
+    would take a robot still braking at the horizon's end for one at rest, so the shield refuses to start."""
+    with pytest.raises(ValueError, match="horizon_s"):
+        SafetyShield(ACTIONS, ShieldParams(moving_rule="passive", accel_max_mps2=0.5))
+    SafetyShield(ACTIONS, ShieldParams(moving_rule="passive", accel_max_mps2=0.5, horizon_s=2.0, steps=20))
+    SafetyShield(ACTIONS, ShieldParams(accel_max_mps2=0.5))  # "hold" has no such need
+
+
+def test_hold_then_passive_without_a_moving_window_is_hold() -> None:
+    """ttc_moving_min_s below one step leaves hold nothing to check: every action stays (the same as "hold"),
+    not the passive check."""
+    for rule in ("hold", "hold_then_passive"):
+        sh = SafetyShield(ACTIONS, ShieldParams(moving_rule=rule, ttc_moving_min_s=0.0))
+        ok = np.zeros(len(ACTIONS), bool)
+        for k in range(4):
+            x_robot, x_person = 0.06 * k, 2.0 - 0.1 * k
+            ok, _ = sh.admissible(disc_ranges(x_person - x_robot, 0.0, 0.25), -math.pi, INC, 0.6, 0.0,
+                                  (x_robot, 0.0, 0.0), 0.1 * k)
+        assert forward(ok) == [0.2, 0.4, 0.6, 0.8], rule

@@ -244,10 +244,15 @@ class ZenohRuntime:
                 th.start()
             self.sd.ready(f"driving with {self.policy.meta.model_name}")
             z, c = self.cfg.zenoh, self.cfg.can
-            log.info("runtime ready: model %s; zenoh %s keys, namespace '%s', listen %s, connect %s%s; "
+            # accept_humble_type_hash relaxes an inbound wire check: say so where operators look first
+            humble = ""
+            if z.accept_humble_type_hash:
+                humble = (", accept_humble_type_hash on (inbound TypeHashNotSupported keys pass)"
+                          if z.key_style == "rmw_zenoh" else ", accept_humble_type_hash on (no effect: bridge keys)")
+            log.info("runtime ready: model %s; zenoh %s keys, namespace '%s', listen %s, connect %s%s%s; "
                      "CAN %s %s; driver %s",
                      self.policy.describe(), z.key_style, z.namespace, z.listen or "-", z.connect or "-",
-                     f", config {z.config_file}" if z.config_file else "", c.interface, c.channel,
+                     f", config {z.config_file}" if z.config_file else "", humble, c.interface, c.channel,
                      self.cfg.motors.driver)
             stop.wait()
         finally:

@@ -185,13 +185,12 @@ def test_rmw_subscriber_accepts_humble_type_hash_only_with_accept_humble_hash(ac
         raw.put(humble, true)  # Humble hash, no attachment: refused either way
         raw.put(other, true, attachment=att)  # another definition's hash: refused either way
         raw.put(humble, true, attachment=att)  # a well-formed Humble sample
-        raw.put(good, true, attachment=att)  # marker: delivered after the three above
-        assert wait_until(lambda: any(r.key == good and r.msg.data for r in got))
-
-        def seen() -> int:
-            return len(got) + sum(a.stats.snapshot()["wire_mismatches"].values())
-
-        settle(seen)
+        raw.put(good, true, attachment=att)  # marker: the only good `true`, put after the three above
+        # one session, one link: Zenoh delivers these in order and the subscriber's callback runs them one
+        # at a time, so once the marker is in `got` the three before it have been checked and counted (no
+        # "quiet for a while" guess that a stalled CI machine could outlast)
+        assert wait_until(lambda: any(r.key == good and r.msg.data for r in got), timeout=10.0)
+        assert got[-1].key == good and got[-1].msg.data is True  # the marker came last
         snap = a.stats.snapshot()
         from_humble = [r for r in got if r.key == humble]
         assert {r.key for r in got} <= {good, humble}

@@ -3,8 +3,8 @@ else is counted (transport stats and the runtime's status) and never reaches the
 
 from __future__ import annotations
 
+import logging
 import threading
-import time
 
 import pytest
 import zenoh
@@ -33,7 +33,6 @@ def test_wrong_hash_type_or_attachment_is_counted_and_dropped():
         payload = m.Bool(True).encode()
         # the link is up once a good sample gets through
         assert wait_until(lambda: (raw.put(good_key, payload, attachment=GOOD_ATT), bool(got))[1])
-        n_good = len(got)
         bad = [
             (f"3/r1/estop/{m.Bool.DDS_TYPE}/RIHS01_" + "0" * 64, GOOD_ATT),   # another definition's hash
             (f"3/r1/estop/{m.Bool.DDS_TYPE}/TypeHashNotSupported", GOOD_ATT),  # Humble
@@ -47,9 +46,12 @@ def test_wrong_hash_type_or_attachment_is_counted_and_dropped():
                 raw.put(key, payload)
             else:
                 raw.put(key, payload, attachment=att)
-        raw.put(good_key, payload, attachment=GOOD_ATT)  # and one good one after them, for ordering
-        assert wait_until(lambda: len(got) > n_good)
-        time.sleep(0.2)
+        # ordering marker (a sequence number of its own): one session's puts arrive in order and are checked
+        # one at a time, so once it is in `got` every bad sample before it has been counted
+        marker = Attachment(2, 0, b"\x02" * 16)
+        raw.put(good_key, payload, attachment=marker.encode())
+        assert wait_until(lambda: any(r.attachment == marker for r in got), 10.0)
+        assert got[-1].attachment == marker
         snap = t.stats.snapshot()
         assert snap["wire_mismatches"] == {"estop": len(bad)}
         assert all(r.key == good_key and r.attachment is not None for r in got)
@@ -101,31 +103,19 @@ def test_runtime_status_shows_wire_mismatches_and_ignores_them(tmp_path):
     assert not th.is_alive()
 
 
-def settled_wire_mismatches(transport: ZenohTransport, quiet_s: float = 0.3, timeout_s: float = 5.0) -> int:
-    """The transport's estop wire-mismatch count once it has not changed for quiet_s."""
-    end = time.monotonic() + timeout_s
-    last, since = -1, time.monotonic()
-    while time.monotonic() < end:
-        n = transport.stats.snapshot()["wire_mismatches"].get("estop", 0)
-        if n != last:
-            last, since = n, time.monotonic()
-        elif time.monotonic() - since >= quiet_s:
-            break
-        time.sleep(0.02)
-    return last
-
-
 @pytest.mark.parametrize("accept_humble", [False, True])
-def test_humble_estop_engages_only_with_accept_humble_type_hash(tmp_path, accept_humble):
+def test_humble_estop_engages_only_with_accept_humble_type_hash(tmp_path, caplog, accept_humble):
     """zenoh.accept_humble_type_hash through RuntimeConfig -> ZenohRuntime: a ROS 2 Humble rmw_zenoh estop
     `true` (TypeHashNotSupported in the key, with the attachment) engages only with the switch on, and is
-    counted as a wire mismatch only with it off; another RIHS01 hash never engages."""
+    counted as a wire mismatch only with it off; another RIHS01 hash never engages; the ready line says when
+    the switch is on."""
     policy = OnnxPolicy(write_policy(tmp_path / "p.onnx"))
     port = free_port()
     cfg = RuntimeConfig()
     cfg.zenoh.listen, cfg.zenoh.connect = [f"tcp/127.0.0.1:{port}"], []
     cfg.zenoh.key_style = "rmw_zenoh"
     cfg.zenoh.accept_humble_type_hash = accept_humble
+    caplog.set_level(logging.INFO, logger="hdlrm.runtime")
     cfg.can.channel = fresh_channel("humble")
     cfg.control.status_period_s = 0.1
     nodes = FakeODrives(cfg.can.channel)
@@ -142,26 +132,47 @@ def test_humble_estop_engages_only_with_accept_humble_type_hash(tmp_path, accept
         raw = peer.session
         other = f"0/estop/{m.Bool.DDS_TYPE}/RIHS01_" + "e" * 64
         humble = f"0/estop/{m.Bool.DDS_TYPE}/TypeHashNotSupported"
+        exact = f"0/estop/{m.Bool.DDS_TYPE}/{m.Bool.TYPE_HASH}"
+        release = m.Bool(False).encode()  # a good estop `false`: no effect while the estop is released
 
-        def mismatches() -> int:
+        def mismatches() -> int:  # as the runtime's status shows it
             return statuses[-1].get("wire_mismatches", {}).get("estop", 0)
 
-        # another definition's hash: refused and counted with the switch on or off
-        assert wait_until(lambda: (raw.put(other, m.Bool(True).encode(), attachment=GOOD_ATT), mismatches() >= 1)[1])
-        assert rt.loop.estop_active is False
-        n_other = settled_wire_mismatches(rt.transport)  # the retried puts still in flight have landed
+        def counted() -> tuple[int, int]:  # (accepted, refused) estop samples, from the runtime's transport
+            snap = rt.transport.stats.snapshot()
+            return snap["received"].get("estop", 0), snap["wire_mismatches"].get("estop", 0)
+
+        # another definition's hash: refused and counted with the switch on or off (retried until the link is up)
+        assert wait_until(lambda: (raw.put(other, m.Bool(True).encode(), attachment=GOOD_ATT),
+                                   mismatches() >= 1)[1], 10.0)
+        # ordering marker: Zenoh delivers one session's puts in order and the estop callback takes them one at
+        # a time, so once the runtime has accepted this `false` (the first good estop sample), every retry put
+        # before it has been counted; no "quiet for a while" guess that a stalled CI machine could outlast
+        raw.put(exact, release, attachment=GOOD_ATT)
+        assert wait_until(lambda: counted()[0] == 1, 10.0)
+        n_other = counted()[1]
+        assert n_other >= 1 and rt.loop.estop_active is False
+        raw.put(humble, m.Bool(True).encode(), attachment=GOOD_ATT)  # one Humble estop `true` (the link is up)
         if accept_humble:
-            assert wait_until(lambda: (raw.put(humble, m.Bool(True).encode(), attachment=GOOD_ATT),
-                                       rt.loop.estop_active)[1])
-            assert wait_until(lambda: statuses[-1]["estop"] is True)
-            # the accepted Humble samples are not wire mismatches
-            assert rt.transport.stats.snapshot()["wire_mismatches"]["estop"] == n_other
+            assert wait_until(lambda: rt.loop.estop_active, 10.0)
+            # accepted (counted as received before its callback engaged the estop), not a wire mismatch
+            assert counted() == (2, n_other)
+            assert wait_until(lambda: statuses[-1]["estop"] is True and mismatches() == n_other, 10.0)
         else:
-            assert wait_until(lambda: (raw.put(humble, m.Bool(True).encode(), attachment=GOOD_ATT),
-                                       mismatches() > n_other)[1])
+            raw.put(exact, release, attachment=GOOD_ATT)  # ordering marker again, after the Humble sample
+            assert wait_until(lambda: counted()[0] >= 2, 10.0)
+            assert counted() == (2, n_other + 1)  # the Humble `true` refused and counted, the marker accepted
+            assert rt.loop.estop_active is False
+            assert wait_until(lambda: mismatches() == n_other + 1, 10.0)  # and the status shows it
             assert "TypeHashNotSupported" in statuses[-1]["last_wire_mismatch"]["estop"]
-            time.sleep(0.3)
-            assert rt.loop.estop_active is False and statuses[-1]["estop"] is False
+            assert statuses[-1]["estop"] is False
+        # the ready line says the wire check is relaxed (logged just after the threads that publish status start)
+
+        def ready() -> list[str]:
+            return [r.getMessage() for r in list(caplog.records) if r.getMessage().startswith("runtime ready")]
+
+        assert wait_until(ready, 10.0) and len(ready()) == 1
+        assert ("accept_humble_type_hash on (inbound TypeHashNotSupported keys pass)" in ready()[0]) is accept_humble
     finally:
         peer.close()
         stop.set()

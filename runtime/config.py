@@ -263,12 +263,13 @@ class ShieldConfig:
     #: clear of them), "passive" (the action for one control step, then a full brake, keeps clear of them
     #: while the robot still moves: only the robot at rest may be reached) or "hold_then_passive" ("passive"
     #: only in cycles where "hold" leaves no driving action); "passive" needs horizon_s >= one control step +
-    #: a stop from the model's top speed at accel_max_mps2 (checked at start). docs/shield.md, "Passive safety".
+    #: a stop from the model's top speed at accel_max_mps2 (checked at start). docs/shield.md, "People:
+    #: passive safety and a margin for people": measured, "hold" kept.
     moving_rule: str = "hold"
     #: range [0, 1]: the margin kept to tracked people (their predicted discs and their scan points) is this
     #: x margin_m; everything else keeps margin_m. Below 1 the robot may pass people closer (a person who sees
-    #: it steps aside), and also whatever the tracker wrongly takes for a person (docs/shield.md, "A margin
-    #: for people", measured: no gain).
+    #: it steps aside), and also whatever the tracker wrongly takes for a person (docs/shield.md, "People:
+    #: passive safety and a margin for people": measured, no gain).
     moving_margin_scale: float = 1.0
 
 

@@ -25,6 +25,12 @@ already closer than ``margin_m`` to a point, that point's threshold becomes its 
 1 cm, so actions that open the gap stay admissible and those that close it do not; ``escape`` then narrows
 the candidates to the actions that get back out of the margin within ``ttc_min_s``.
 
+Against people two settings are measured but off by default (docs/shield.md, "People: passive safety and a
+margin for people"): ``moving_rule`` "passive" checks the discs against one step of the action followed by a
+full brake, counting contacts only while the robot still moves ("hold_then_passive": only in cycles where the
+hold check leaves nothing that drives), and ``moving_margin_scale`` < 1 keeps a smaller margin to tracked
+people than ``margin_m``.
+
 The shield takes the best Q among the candidates: the admissible actions (after ``escape``), or the
 fallback's; when only in-place turns are left, ``hold_turn`` keeps the direction the first such cycle chose
 (the policy's Q of turning left and right flipped from cycle to cycle next to walls). If none is admissible,

@@ -94,6 +94,13 @@ class HDLRMConfig:
     #: validation; "act_and_target" = also the Bellman target's argmax over s' is restricted to the actions
     #: the shield admitted at s' (masks stored in the replay buffer).
     shield_training: str = "off"
+    #: With shield_training on, range (0, 1]: the fraction of the training envs (the first
+    #: round(fraction x n_envs); env types are dealt round-robin, so every type gets its share) that act through
+    #: the shield; the others act as with "off" (their masks: every action). 1 = all. A policy trained wholly
+    #: behind the shield never learns to keep its own distance from people who do not see it (docs/shield.md,
+    #: "`act` at 250k steps"); one trained wholly without it never sees the states the shield leads it into.
+    #: Validation acts behind the shield either way.
+    shield_training_fraction: float = 1.0
 
     # --- schedule -----------------------------------------------------------------------------------
     #: Total environment steps (transitions over all envs).
@@ -189,6 +196,8 @@ class HDLRMConfig:
              f"guidance_subgoal_distance must be 'lookahead' or 'path' (got '{self.guidance_subgoal_distance}')")
         need(self.shield_training in SHIELD_TRAINING_MODES,
              f"shield_training must be one of {', '.join(SHIELD_TRAINING_MODES)} (got '{self.shield_training}')")
+        need(0 < self.shield_training_fraction <= 1,
+             f"shield_training_fraction must be in (0, 1] (got {self.shield_training_fraction})")
         need(self.image in ("", "depth", "rgbd"), f"image must be '', 'depth' or 'rgbd' (got '{self.image}')")
         need(0 < self.gamma < 1, "gamma must be in (0, 1)")
         need(self.lr > 0 and self.batch_size >= 1, "lr > 0 and batch_size >= 1")

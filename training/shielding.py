@@ -31,7 +31,9 @@ MASK_KEY = "shield_mask"
 class TrainingShield:
     """The shields of a vector environment's robots, run once per env step on its raw observation."""
 
-    def __init__(self, env: Any, actions: Any, period_s: float):
+    def __init__(self, env: Any, actions: Any, period_s: float, fraction: float = 1.0):
+        """``fraction``: the first round(fraction x n_envs) envs act through the shield; the others are free
+        (every action a candidate: plain epsilon-greedy; HDLRMConfig.shield_training_fraction)."""
         raw, robot = getattr(env, "raw_observation", None), getattr(env, "robot", None)
         if not callable(raw) or robot is None:
             raise ConfigError("shield_training needs an environment with raw_observation() and robot (the fast "
@@ -39,7 +41,9 @@ class TrainingShield:
         from hdlrm.sim_bridge.evaluation.cli import shield_params  # the parameters hdlrm-eval --shield on uses
 
         self.env = env
-        self.vec = VecShield(actions, shield_params(robot), int(env.n_envs), period_s)
+        n = int(env.n_envs)
+        self.vec = VecShield(actions, shield_params(robot), n, period_s)
+        self.free = np.arange(n) >= round(float(fraction) * n)  # (N,) rows that act without the shield
         self.decisions = 0
         self.overrides = 0  # greedy decisions whose action differs from the unshielded argmax
         self.fallbacks = 0  # no admissible action
@@ -50,9 +54,10 @@ class TrainingShield:
         if ended is not None and ended.any():
             self.vec.reset_tracks(np.asarray(ended, dtype=bool))  # a mask (integer arrays are indices there)
         ok = self.vec.admissible(self.env.raw_observation())
-        self.fallbacks += int(np.count_nonzero(~ok.any(axis=1)))
+        self.fallbacks += int(np.count_nonzero(~ok.any(axis=1) & ~self.free))
         cand = self.vec.candidates(ok)
         cand[~cand.any(axis=1)] = True  # brake_turn with no in-place entry: the table has no brake; any action
+        cand[self.free] = True
         return cand
 
     def act(self, q: np.ndarray, cand: np.ndarray, epsilon: float, rng: np.random.Generator) -> np.ndarray:

@@ -221,7 +221,8 @@ class Trainer:
         env = self.factory(cfg, n, slots, env_seed)
         obs = env.reset(seed=env_seed)
         # shield_training: the runtime's shield, one per env, once per env step (hdlrm.training.shielding)
-        shield = TrainingShield(env, cfg.actions, cfg.control_period_s) if shielded else None
+        shield = (TrainingShield(env, cfg.actions, cfg.control_period_s, cfg.shield_training_fraction) if shielded
+                  else None)
         store_masks = cfg.shield_training == "act_and_target"
         cand = shield.candidates() if shield is not None else None
         nstep = NStepAccumulator(n, cfg.n_step, cfg.gamma)

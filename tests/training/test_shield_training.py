@@ -93,6 +93,22 @@ def test_masked_argmax_and_exploration_pick_only_candidates() -> None:
     assert rates["shield_overrides"] == pytest.approx(1 / 402)  # one greedy decision changed in 402
 
 
+def test_shield_training_fraction_leaves_the_other_envs_free() -> None:
+    """fraction 0.5 of two envs: robot 0 (facing a wall) still acts through the shield; a free robot would
+    see every action as a candidate even where the shield masks some (its fallbacks are not counted)."""
+    cfg = HDLRMConfig()
+    straight = cfg.actions.index((0.8, 0.0))
+    env = _RawEnv()
+    env.ranges = np.stack([env.ranges[0], env.ranges[0]])  # both robots face the wall now
+    both = TrainingShield(env, cfg.actions, cfg.control_period_s).candidates()
+    assert not both[0, straight] and not both[1, straight]
+    half = TrainingShield(env, cfg.actions, cfg.control_period_s, fraction=0.5).candidates()
+    assert not half[0, straight] and half[1].all()
+    assert (half[0] == both[0]).all()
+    with pytest.raises(ConfigError, match="shield_training_fraction"):
+        HDLRMConfig(shield_training="act", shield_training_fraction=0.0).validate()
+
+
 def _tiny(**kw: object) -> HDLRMConfig:
     base: dict[str, object] = dict(scan_beams=16, scan_history=2, conv_channels=(3,), scan_feat=6, state_feat=4,
                                    z_dim=5, head_hidden=7, actions=((0.0, 1.0), (0.5, 0.0), (0.5, -1.0)),

@@ -162,6 +162,7 @@ def test_signal_zero_velocity_then_idle_then_exit(tmp_path, sig):
         ("listen_address", "zenoh session cannot start: Can not create a new TCP listener"),
         ("listen_port", "zenoh session cannot start: invalid port value"),
         ("listen_protocol", "zenoh session cannot start: Unicast not supported for udx protocol"),
+        ("shield_for_model", "[shield] with this model: shield.moving_rule = 'passive' needs horizon_s"),
     ],
 )
 def test_every_startup_failure_exits_2_in_one_line_without_library_paths(tmp_path, capsys, kind, needle):
@@ -178,6 +179,9 @@ def test_every_startup_failure_exits_2_in_one_line_without_library_paths(tmp_pat
         args = ["--namespace", "bad name!"]
     elif kind == "topic":
         cfg.write_text('[topics]\nscan = "sc*an"\n')
+        args = ["--config", str(cfg)]
+    elif kind == "shield_for_model":  # valid on its own, but the model's 0.8 m/s cannot stop within 1 s
+        cfg.write_text('[shield]\nmoving_rule = "passive"\naccel_max_mps2 = 0.5\n')
         args = ["--config", str(cfg)]
     else:
         listen = {"listen_address": "tcp/203.0.113.7:7447", "listen_port": "tcp/127.0.0.1:notaport",

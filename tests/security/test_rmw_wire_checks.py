@@ -3,6 +3,7 @@ else is counted (transport stats and the runtime's status) and never reaches the
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 
@@ -21,6 +22,40 @@ from hdlrm.runtime.ros2.keys import Attachment
 from hdlrm.runtime.transport.zenoh_transport import Received, ZenohTransport, make_zenoh_config
 
 GOOD_ATT = Attachment(1, 0, b"\x02" * 16).encode()
+
+
+@contextlib.contextmanager
+def rmw_runtime(tmp_path, tag: str, **zenoh_settings):
+    """A ZenohRuntime in rmw_zenoh key style on a fresh loopback port and CAN channel (fake ODrives), running
+    in a thread, and a peer transport that collects its status: yields (runtime, peer, statuses). Closed,
+    and the runtime thread joined, on exit."""
+    policy = OnnxPolicy(write_policy(tmp_path / "p.onnx"))
+    port = free_port()
+    cfg = RuntimeConfig()
+    cfg.zenoh.listen, cfg.zenoh.connect = [f"tcp/127.0.0.1:{port}"], []
+    cfg.zenoh.key_style = "rmw_zenoh"
+    for key, value in zenoh_settings.items():
+        setattr(cfg.zenoh, key, value)
+    cfg.can.channel = fresh_channel(tag)
+    cfg.control.status_period_s = 0.1
+    nodes = FakeODrives(cfg.can.channel)
+    rt = ZenohRuntime(policy, cfg)
+    stop = threading.Event()
+    th = threading.Thread(target=rt.run, args=(stop,))
+    th.start()
+    statuses: list[dict] = []
+    peer = ZenohTransport([f"tcp/127.0.0.1:{port}"], key_style="rmw_zenoh")
+    try:
+        peer.open()
+        peer.subscribe_latest("hdlrm/status", m.String, lambda r: statuses.append(m.parse_status(r.msg)))
+        assert wait_until(lambda: bool(statuses), 10.0)
+        yield rt, peer, statuses
+    finally:
+        peer.close()
+        stop.set()
+        th.join(10)
+        nodes.close()
+    assert not th.is_alive()
 
 
 def test_wrong_hash_type_or_attachment_is_counted_and_dropped():
@@ -61,24 +96,7 @@ def test_wrong_hash_type_or_attachment_is_counted_and_dropped():
 
 def test_runtime_status_shows_wire_mismatches_and_ignores_them(tmp_path):
     """A bogus-hash and an attachment-less estop `true` neither stop the robot nor vanish unseen."""
-    policy = OnnxPolicy(write_policy(tmp_path / "p.onnx"))
-    port = free_port()
-    cfg = RuntimeConfig()
-    cfg.zenoh.listen, cfg.zenoh.connect = [f"tcp/127.0.0.1:{port}"], []
-    cfg.zenoh.key_style = "rmw_zenoh"
-    cfg.can.channel = fresh_channel("wire")
-    cfg.control.status_period_s = 0.1
-    nodes = FakeODrives(cfg.can.channel)
-    rt = ZenohRuntime(policy, cfg)
-    stop = threading.Event()
-    th = threading.Thread(target=rt.run, args=(stop,))
-    th.start()
-    statuses: list[dict] = []
-    peer = ZenohTransport([f"tcp/127.0.0.1:{port}"], key_style="rmw_zenoh")
-    try:
-        peer.open()
-        peer.subscribe_latest("hdlrm/status", m.String, lambda r: statuses.append(m.parse_status(r.msg)))
-        assert wait_until(lambda: bool(statuses), 10.0)
+    with rmw_runtime(tmp_path, "wire") as (rt, peer, statuses):
         raw = peer.session
         bogus = f"0/estop/{m.Bool.DDS_TYPE}/RIHS01_" + "f" * 64
         exact = f"0/estop/{m.Bool.DDS_TYPE}/{m.Bool.TYPE_HASH}"
@@ -95,12 +113,6 @@ def test_runtime_status_shows_wire_mismatches_and_ignores_them(tmp_path):
         # a well-formed one from our own publisher does latch (the check is not a blanket drop)
         pub = peer.publisher("estop", m.Bool)
         assert wait_until(lambda: (pub.put(m.Bool(True)), rt.loop.estop_active)[1])
-    finally:
-        peer.close()
-        stop.set()
-        th.join(10)
-        nodes.close()
-    assert not th.is_alive()
 
 
 @pytest.mark.parametrize("accept_humble", [False, True])
@@ -109,26 +121,8 @@ def test_humble_estop_engages_only_with_accept_humble_type_hash(tmp_path, caplog
     `true` (TypeHashNotSupported in the key, with the attachment) engages only with the switch on, and is
     counted as a wire mismatch only with it off; another RIHS01 hash never engages; the ready line says when
     the switch is on."""
-    policy = OnnxPolicy(write_policy(tmp_path / "p.onnx"))
-    port = free_port()
-    cfg = RuntimeConfig()
-    cfg.zenoh.listen, cfg.zenoh.connect = [f"tcp/127.0.0.1:{port}"], []
-    cfg.zenoh.key_style = "rmw_zenoh"
-    cfg.zenoh.accept_humble_type_hash = accept_humble
     caplog.set_level(logging.INFO, logger="hdlrm.runtime")
-    cfg.can.channel = fresh_channel("humble")
-    cfg.control.status_period_s = 0.1
-    nodes = FakeODrives(cfg.can.channel)
-    rt = ZenohRuntime(policy, cfg)
-    stop = threading.Event()
-    th = threading.Thread(target=rt.run, args=(stop,))
-    th.start()
-    statuses: list[dict] = []
-    peer = ZenohTransport([f"tcp/127.0.0.1:{port}"], key_style="rmw_zenoh")
-    try:
-        peer.open()
-        peer.subscribe_latest("hdlrm/status", m.String, lambda r: statuses.append(m.parse_status(r.msg)))
-        assert wait_until(lambda: bool(statuses), 10.0)
+    with rmw_runtime(tmp_path, "humble", accept_humble_type_hash=accept_humble) as (rt, peer, statuses):
         raw = peer.session
         other = f"0/estop/{m.Bool.DDS_TYPE}/RIHS01_" + "e" * 64
         humble = f"0/estop/{m.Bool.DDS_TYPE}/TypeHashNotSupported"
@@ -173,9 +167,3 @@ def test_humble_estop_engages_only_with_accept_humble_type_hash(tmp_path, caplog
 
         assert wait_until(ready, 10.0) and len(ready()) == 1
         assert ("accept_humble_type_hash on (inbound TypeHashNotSupported keys pass)" in ready()[0]) is accept_humble
-    finally:
-        peer.close()
-        stop.set()
-        th.join(10)
-        nodes.close()
-    assert not th.is_alive()

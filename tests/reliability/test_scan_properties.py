@@ -31,7 +31,10 @@ PROPS = settings(max_examples=60, deadline=None, derandomize=True, database=None
                  suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture,
                                         HealthCheck.data_too_large])
 
-RANGE = st.one_of(st.floats(width=32), st.sampled_from([np.nan, np.inf, -np.inf, 0.0, -1.0, 1e30]))
+# every sampled value exactly representable in float32 (hypothesis >= 6.175 refuses array elements that are not:
+# 1e30 is not, float32(1e30) is)
+RANGE = st.one_of(st.floats(width=32),
+                  st.sampled_from([np.nan, np.inf, -np.inf, 0.0, -1.0, float(np.float32(1e30))]))
 
 
 @PROPS

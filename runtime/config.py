@@ -19,6 +19,7 @@ from hdlrm.runtime.contract import config_loader
 from hdlrm.runtime.contract.errors import ConfigError
 from hdlrm.runtime.contract.robot import RobotDescription, load_robot
 from hdlrm.runtime.control.estop_authority import check_release_sources
+from hdlrm.runtime.control.shield import FALLBACKS, MOVING_RULES
 
 __all__ = ["ConfigError", "RobotDescription", "RuntimeConfig", "config_from_dict", "load_config"]
 
@@ -441,8 +442,8 @@ class RuntimeConfig:
         _choice("safety.estop_mode", s.estop_mode, ("odrive", "zero"))
         check_release_sources("safety.estop_release_sources", s.estop_release_sources)
         sh = self.shield
-        _choice("shield.fallback", sh.fallback, ("least_bad", "max_clearance", "brake_turn"))
-        _choice("shield.moving_rule", sh.moving_rule, ("hold", "passive", "hold_then_passive"))
+        _choice("shield.fallback", sh.fallback, FALLBACKS)
+        _choice("shield.moving_rule", sh.moving_rule, MOVING_RULES)
         if not 0.0 <= sh.moving_margin_scale <= 1.0:
             raise ConfigError(f"shield.moving_margin_scale must lie in [0, 1], got {sh.moving_margin_scale}")
         if max(sh.ttc_min_s, sh.ttc_moving_min_s) > sh.horizon_s:

@@ -53,8 +53,8 @@ class TrainingShield:
         ``ended`` rows started a new episode and start with no obstacle tracks)."""
         if ended is not None and ended.any():
             self.vec.reset_tracks(np.asarray(ended, dtype=bool))  # a mask (integer arrays are indices there)
-        ok = self.vec.admissible(self.env.raw_observation())
-        self.fallbacks += int(np.count_nonzero(~ok.any(axis=1) & ~self.free))
+        ok = self.vec.admissible(self.env.raw_observation(), ~self.free)  # free rows: no shield cycle
+        self.fallbacks += int(np.count_nonzero(~ok.any(axis=1)))
         cand = self.vec.candidates(ok)
         cand[~cand.any(axis=1)] = True  # brake_turn with no in-place entry: the table has no brake; any action
         cand[self.free] = True

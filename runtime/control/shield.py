@@ -446,12 +446,9 @@ class SafetyShield:
                 mviol = np.minimum.reduce(dm, axis=0) < 0.0
                 hold_ok = (~np.logical_or.reduce(mviol[: self._k_moving], axis=0) if self._k_moving
                            else np.ones(n_a, bool))
-                if p.moving_rule == "hold":
-                    ok &= hold_ok
-                elif p.moving_rule == "passive" or not (ok & hold_ok & self._drives).any():
-                    ok &= self._passive_ok(mz, mvel, mrad + p.robot_radius_m + thr_k)
-                else:
-                    ok &= hold_ok
+                passive = p.moving_rule == "passive" or (
+                    p.moving_rule == "hold_then_passive" and not (ok & hold_ok & self._drives).any())
+                ok &= self._passive_ok(mpos, mrad + p.robot_radius_m + thr_k) if passive else hold_ok
         self._last_rows, self._last_reach2, self._last_mviol = g.point_rows, reach_s2, mviol
         self._last_rf, self._last_geom = rf, g
         self._last_discs = (mz, mvel, mrad) if mviol is not None else None
@@ -459,9 +456,10 @@ class SafetyShield:
         self._min_clearance = None
         return ok, n_moving
 
-    def _passive_ok(self, mz: np.ndarray, mvel: np.ndarray, reach: np.ndarray) -> np.ndarray:
-        """(A,) the actions that keep clear of the moving discs (centre mz, velocity mvel, violation distance
-        ``reach`` (K,)) while the robot still moves, when taken for one step and then braked at the limits.
+    def _passive_ok(self, mpos: np.ndarray, reach: np.ndarray) -> np.ndarray:
+        """(A,) the actions that keep clear of the moving discs (predicted centres ``mpos`` (K, T), violation
+        distance ``reach`` (K,)) while the robot still moves, when taken for one step and then braked at the
+        limits.
         A disc that reaches the robot after it stands still does not count: the robot cannot be at fault there,
         and a person who sees it goes round (passive safety; moving_rule "passive")."""
         vw1 = self._vw[:, :1, :]  # (2, 1, A): the first step, as in the hold rollout
@@ -474,8 +472,6 @@ class SafetyShield:
         np.sin(heading, out=cs[1])
         cs *= vwb[0]
         xy = self._position_sum @ cs  # (2, T, A)
-        mpos = mvel[:, None] * self.t
-        mpos += mz[:, None]  # (K, T)
         dm = np.abs((xy[0] + 1j * xy[1]) - mpos[:, :, None])
         dm -= reach[:, None, None]
         viol = np.minimum.reduce(dm, axis=0) < 0.0  # (T, A)
@@ -711,8 +707,9 @@ class VecShield:
         for i in sel:
             self.shields[int(i)].reset()
 
-    def admissible(self, obs: Mapping[str, Any]) -> np.ndarray:
-        """(N, A) admissible masks for one batch of raw observations: one shield cycle per robot."""
+    def admissible(self, obs: Mapping[str, Any], rows: np.ndarray | None = None) -> np.ndarray:
+        """(N, A) admissible masks for one batch of raw observations: one shield cycle per robot, or only for
+        the robots of the (N,) bool mask ``rows`` (the others: every action, no cycle run)."""
         ranges = np.asarray(obs["ranges"])
         pose = np.asarray(obs["pose"], dtype=np.float64).reshape(-1, 3)
         vel = np.asarray(obs["velocity"], dtype=np.float64).reshape(-1, 2)
@@ -724,8 +721,10 @@ class VecShield:
         a_min, inc = float(obs["angle_min"]), float(obs["angle_increment"])
         jump = np.hypot(*(pose[:, :2] - self._last_xy).T) > self.reset_jump_m
         self._last_xy = pose[:, :2].copy()
-        ok = np.empty((n, len(self.actions)), dtype=bool)
-        for i in range(n):
+        ok = np.ones((n, len(self.actions)), dtype=bool)
+        if rows is not None:
+            self.n_moving[~np.asarray(rows, dtype=bool)] = 0
+        for i in range(n) if rows is None else np.flatnonzero(rows):
             if jump[i]:
                 self.shields[i].reset()
             ok[i], self.n_moving[i] = self.shields[i].admissible(

@@ -102,6 +102,14 @@ class HDLRMConfig:
     #: Validation acts behind the shield either way.
     shield_training_fraction: float = 1.0
 
+    #: Warm start: "" (default: a fresh network) or the path (relative to the working directory) of an
+    #: hdlrm-train checkpoint (``checkpoints/best.pt`` of an earlier run) whose online network weights start
+    #: both the online and the target network. Optimiser, schedule (epsilon, PER beta), replay and counters
+    #: start fresh, so lower ``eps_start`` for a fine-tune. The checkpoint's config must agree on every
+    #: field in hdlrm.training.trainer.WARM_START_FIELDS (the network's shapes and what its inputs mean);
+    #: anything else (env mix, reward, shield_training, ...) may differ: that is what a fine-tune changes.
+    init_weights: str = ""
+
     # --- schedule -----------------------------------------------------------------------------------
     #: Total environment steps (transitions over all envs).
     total_steps: int = 300_000
@@ -198,6 +206,8 @@ class HDLRMConfig:
              f"shield_training must be one of {', '.join(SHIELD_TRAINING_MODES)} (got '{self.shield_training}')")
         need(0 < self.shield_training_fraction <= 1,
              f"shield_training_fraction must be in (0, 1] (got {self.shield_training_fraction})")
+        need(not self.init_weights or Path(self.init_weights).is_file(),
+             f"init_weights: checkpoint {self.init_weights} not found")
         need(self.image in ("", "depth", "rgbd"), f"image must be '', 'depth' or 'rgbd' (got '{self.image}')")
         need(0 < self.gamma < 1, "gamma must be in (0, 1)")
         need(self.lr > 0 and self.batch_size >= 1, "lr > 0 and batch_size >= 1")

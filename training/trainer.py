@@ -12,6 +12,7 @@ Outputs under the run directory:
 from __future__ import annotations
 
 import csv
+import hashlib
 import os
 import random
 import subprocess
@@ -27,6 +28,7 @@ import numpy as np
 import torch
 
 from hdlrm.runtime.cli_common import Progress
+from hdlrm.runtime.contract.errors import ConfigError
 from hdlrm.training.buffers import NStepAccumulator, UniformReplay, make_replay
 from hdlrm.training.config import HDLRMConfig
 from hdlrm.training.dqn import DQNAgent
@@ -55,6 +57,40 @@ PROGRESS_FIELDS = [
     "updates_per_s",
     "env_steps_per_s",
 ]
+
+
+#: Config fields a warm start (HDLRMConfig.init_weights) must share with its checkpoint: the network's shapes
+#: and what its inputs and outputs mean. A differing action table or scan encoding would load (or fail to
+#: load) weights that answer a different question.
+WARM_START_FIELDS = (
+    "actions", "scan_beams", "scan_history", "scan_normalisation", "control_period_s", "image", "image_size",
+    "conv_channels", "scan_feat", "state_feat", "image_feat", "z_dim", "head_hidden", "head_activation",
+    "dueling", "guidance_subgoal_distance",
+)
+
+
+def warm_start(agent: DQNAgent, cfg: HDLRMConfig) -> dict[str, Any]:
+    """Load ``cfg.init_weights``' online network into ``agent``'s online and target networks; returns what the
+    provenance records (path, sha256, the checkpoint's own provenance). ConfigError when the checkpoint is
+    unreadable or its config differs on a WARM_START_FIELDS field."""
+    path = Path(cfg.init_weights)
+    try:
+        d = torch.load(path, map_location="cpu", weights_only=False)
+        saved = dict(d["config"])  # as written by HDLRMConfig.to_dict (lists, not tuples), not re-validated
+        online = d["agent"]["online"]
+    except Exception as e:  # not a torch file, or no config / agent in it
+        raise ConfigError(f"init_weights: {path} is not an hdlrm-train checkpoint ({type(e).__name__}: {e})") from None
+    mine = cfg.to_dict()
+    differ = [f"{k} ({saved.get(k)!r} there, {mine[k]!r} here)" for k in WARM_START_FIELDS if saved.get(k) != mine[k]]
+    if differ:
+        raise ConfigError(f"init_weights: {path} has another network or input: " + "; ".join(differ))
+    agent.online.load_state_dict(online)
+    agent.target.load_state_dict(online)
+    return {
+        "path": str(path),
+        "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+        "provenance": d.get("provenance", {}),
+    }
 
 
 def seed_everything(cfg: HDLRMConfig) -> None:
@@ -127,6 +163,8 @@ class Trainer:
         seed_everything(cfg)
         self.net = build_network(cfg)
         self.agent = DQNAgent(cfg, self.net)
+        if cfg.init_weights:  # a resume then replaces these with its own latest.pt
+            self.provenance["init_weights"] = warm_start(self.agent, cfg)
         self.replay: UniformReplay = make_replay(
             cfg.replay, cfg.replay_size, obs_shapes(cfg), cfg.per_alpha, cfg.per_eps, cfg.seed
         )

@@ -76,3 +76,29 @@ def test_plot_compare_cli(tmp_path):
     assert out.read_bytes()[:4] == b"\x89PNG"
     with pytest.raises(SystemExit):
         main([str(out), f"C={tmp_path / 'missing'}"])
+
+
+def test_warm_start_loads_the_checkpoint_network_and_refuses_another(tmp_path, tiny_cfg):
+    from hdlrm.runtime.contract.errors import ConfigError
+
+    first = Trainer(tiny_cfg, tmp_path / "a", env_factory=stub_factory, tensorboard=False, progress=False)
+    first.train()
+    best = tmp_path / "a" / "checkpoints" / "best.pt"
+    saved = torch.load(best, weights_only=False)["agent"]["online"]
+    cfg = dataclasses.replace(tiny_cfg, init_weights=str(best), seed=9, eps_start=0.1)
+    t = Trainer(cfg, tmp_path / "b", env_factory=stub_factory, tensorboard=False, progress=False)
+    for net in (t.agent.online, t.agent.target):  # both start from the checkpoint, not the seed-9 init
+        assert all(torch.equal(a, saved[k]) for k, a in net.state_dict().items())
+    assert t.provenance["init_weights"]["path"] == str(best) and len(t.provenance["init_weights"]["sha256"]) == 64
+    t.train()  # and it trains on from there
+    assert t.agent.n_updates > 0
+    assert torch.load(tmp_path / "b" / "checkpoints" / "best.pt", weights_only=False)["provenance"]["init_weights"]
+    with pytest.raises(ConfigError, match=r"scan_history \(3 there, 1 here\)"):
+        Trainer(dataclasses.replace(cfg, scan_history=1), tmp_path / "c", env_factory=stub_factory,
+                tensorboard=False, progress=False)
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ConfigError, match="not an hdlrm-train checkpoint"):
+        Trainer(dataclasses.replace(cfg, init_weights=str(tmp_path / "junk.pt")), tmp_path / "d",
+                env_factory=stub_factory, tensorboard=False, progress=False)
+    with pytest.raises(ConfigError, match="not found"):
+        dataclasses.replace(cfg, init_weights=str(tmp_path / "missing.pt")).validate()

@@ -217,6 +217,7 @@ def run_check_motors(cfg: RuntimeConfig, wheel_rev_s: float, duration_s: float) 
     z = cfg.zenoh
     transport = ZenohTransport(key_style=z.key_style, namespace=z.namespace,  # type: ignore[arg-type]
                                domain_id=z.domain_id, accept_humble_hash=z.accept_humble_type_hash,
+                               publish_humble_hash=z.publish_humble_type_hash,
                                config=make_zenoh_config(z.connect, z.listen, config_file=z.config_file or None))
     try:
         try:

@@ -57,6 +57,11 @@ class ZenohConfig:
     #: RIHS01 hash (another message definition) is still refused and counted; the DDS type name, the
     #: 33-byte attachment and the strict CDR decode are then the only checks on a Humble sample.
     accept_humble_type_hash: bool = False
+    #: rmw_zenoh key style only: put "TypeHashNotSupported" instead of our RIHS01 hashes in the keys we
+    #: publish to and in our liveliness tokens, so that ROS 2 Humble rmw_zenoh_cpp subscribers (exact-key
+    #: subscribers) receive cmd_vel, status, ...; Jazzy and later nodes then do not. Implies
+    #: accept_humble_type_hash. For a robot whose ROS 2 graph is Humble.
+    publish_humble_type_hash: bool = False
 
 
 @dataclass

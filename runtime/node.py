@@ -51,6 +51,7 @@ class ZenohRuntime:
             namespace=z.namespace,
             domain_id=z.domain_id,
             accept_humble_hash=z.accept_humble_type_hash,
+            publish_humble_hash=z.publish_humble_type_hash,
             config=zconf,
         )
         # the driver named by [motors] driver, through the hdlrm.motor_drivers registry
@@ -249,6 +250,9 @@ class ZenohRuntime:
             if z.accept_humble_type_hash:
                 humble = (", accept_humble_type_hash on (inbound TypeHashNotSupported keys pass)"
                           if z.key_style == "rmw_zenoh" else ", accept_humble_type_hash on (no effect: bridge keys)")
+            if z.publish_humble_type_hash:
+                humble += (", publish_humble_type_hash on (our keys carry TypeHashNotSupported: Humble graph)"
+                           if z.key_style == "rmw_zenoh" else ", publish_humble_type_hash on (no effect: bridge keys)")
             log.info("runtime ready: model %s; zenoh %s keys, namespace '%s', listen %s, connect %s%s%s; "
                      "CAN %s %s; driver %s",
                      self.policy.describe(), z.key_style, z.namespace, z.listen or "-", z.connect or "-",

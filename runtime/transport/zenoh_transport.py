@@ -275,10 +275,11 @@ class Subscription(Generic[M]):
     def _check_rmw(self, sample: zenoh.Sample) -> Attachment | str:
         """rmw_zenoh style: the sample's attachment, or why the sample is refused. The key's DDS type name
         must be ours and its type hash our RIHS01 hash: a sample of another definition would decode into
-        garbage or be a spoof. The transport's ``accept_humble_hash`` also lets Humble's hash-less
-        ``TypeHashNotSupported`` through (any *other* hash is still refused); ``any_hash`` lets every hash
-        through. rmw_zenoh_cpp attaches the 33-byte sequence/timestamp/GID record to every sample, so a
-        sample without one did not come from it."""
+        garbage or be a spoof. The transport's ``accept_humble_hash`` (or ``publish_humble_hash``) also lets
+        Humble's hash-less ``TypeHashNotSupported`` through (any *other* hash is still refused); ``any_hash``
+        lets every hash through. rmw_zenoh_cpp attaches the sequence/timestamp/GID record to every sample
+        (33 bytes; 77 in its first releases, see :class:`Attachment`), so a sample without one did not come
+        from it."""
         key = str(sample.key_expr)
         parts = key.rsplit("/", 2)
         if len(parts) != 3 or parts[1] != self.msg_cls.DDS_TYPE:
@@ -384,7 +385,8 @@ class Subscription(Generic[M]):
 
 
 class TypedPublisher(Generic[M]):
-    """``put(msg)`` encodes to CDR and publishes; in rmw_zenoh style with the 33-byte attachment."""
+    """``put(msg)`` encodes to CDR and publishes; in rmw_zenoh style with the 33-byte attachment (which
+    Humble >= 0.1.2 and Jazzy >= 0.2.4 subscribers read; their first releases read only the legacy one)."""
 
     def __init__(self, transport: ZenohTransport, topic: str, msg_cls: type[M], key: str, attach: bool):
         self.topic, self.msg_cls, self.key = topic, msg_cls, key
@@ -436,6 +438,7 @@ class ZenohTransport:
         config_file: str | None = None,
         any_hash: bool = False,
         accept_humble_hash: bool = False,
+        publish_humble_hash: bool = False,
         node_name: str = "hdlrm_runtime",
         announce: bool | None = None,
     ) -> None:
@@ -444,6 +447,10 @@ class ZenohTransport:
         ``accept_humble_hash``: rmw_zenoh style, accept Humble's literal ``TypeHashNotSupported`` as well as
         our RIHS01 hash, and still refuse (and count) any other RIHS01 hash, i.e. another message
         definition; the DDS type name and attachment checks are unchanged. Off by default.
+        ``publish_humble_hash``: rmw_zenoh style, put Humble's ``TypeHashNotSupported`` instead of our RIHS01
+        hash in the keys we publish to and in our liveliness tokens, so that ROS 2 Humble rmw_zenoh_cpp
+        subscribers (which subscribe to the exact key, hash chunk included) receive our publications; Jazzy
+        and later subscribers then do not. Implies ``accept_humble_hash`` (a Humble graph). Off by default.
         ``announce``: declare rmw_zenoh liveliness tokens (a node ``node_name`` and one per publisher /
         subscription) so ROS 2 graph tools list them; default: on in rmw_zenoh style, off in bridge style."""
         if key_style not in ("bridge", "rmw_zenoh"):
@@ -452,7 +459,10 @@ class ZenohTransport:
         self.namespace = namespace
         self.domain_id = int(domain_id)
         self.any_hash = any_hash
-        self.accept_humble_hash = accept_humble_hash
+        self.publish_humble_hash = publish_humble_hash
+        self.accept_humble_hash = accept_humble_hash or publish_humble_hash
+        #: the type-hash chunk of our publication keys and liveliness tokens (None: each type's RIHS01 hash)
+        self.outbound_type_hash: str | None = HUMBLE_TYPE_HASH if publish_humble_hash else None
         if config is None:
             config = make_zenoh_config(connect, listen, multicast, config_file=config_file or None)
         self._config = config
@@ -500,7 +510,7 @@ class ZenohTransport:
             return None
         eid, self._next_entity_id = self._next_entity_id, self._next_entity_id + 1
         key = entity_token(kind, self.domain_id, self.zid, 0, eid, self.node_name, topic, msg_cls,  # type: ignore[arg-type]
-                           self.namespace)
+                           self.namespace, type_hash=self.outbound_type_hash)
         return self.session.liveliness().declare_token(key)
 
     def close(self) -> None:
@@ -536,7 +546,7 @@ class ZenohTransport:
 
     # --- keys ------------------------------------------------------------------------------------
     def pub_key(self, topic: str, msg_cls: type[Message]) -> str:
-        return topic_key(topic, msg_cls, self.key_style, self.namespace, self.domain_id)
+        return topic_key(topic, msg_cls, self.key_style, self.namespace, self.domain_id, self.outbound_type_hash)
 
     def sub_key(self, topic: str, msg_cls: type[Message]) -> str:
         """The publish key; in rmw_zenoh style with the type and hash chunks as ``*``, so that a sample of

@@ -101,6 +101,13 @@ class HDLRMConfig:
     #: "`act` at 250k steps"); one trained wholly without it never sees the states the shield leads it into.
     #: Validation acts behind the shield either way.
     shield_training_fraction: float = 1.0
+    #: With shield_training on, >= 0: "shielding with punishment" (Alshiekh et al. 2018). When the shield
+    #: keeps a shielded env's greedy action from being taken (the unshielded argmax is not admissible), the
+    #: replay also gets that action as a transition that ends its episode with reward -shield_override_penalty
+    #: (no bootstrap), besides the transition of the action taken. The network then learns what the shield
+    #: forbids instead of coming to lean on it (docs/shield.md, "Fine-tuning behind the shield"). 0 = off; the
+    #: simulator's collision penalty (reward_collision_penalty, 10) is the natural scale.
+    shield_override_penalty: float = 0.0
 
     #: Warm start: "" (default: a fresh network) or the path (relative to the working directory) of an
     #: hdlrm-train checkpoint (``checkpoints/best.pt`` of an earlier run) whose online network weights start
@@ -208,6 +215,8 @@ class HDLRMConfig:
              f"shield_training_fraction must be in (0, 1] (got {self.shield_training_fraction})")
         need(not self.init_weights or Path(self.init_weights).is_file(),
              f"init_weights: checkpoint {self.init_weights} not found")
+        need(math.isfinite(self.shield_override_penalty) and self.shield_override_penalty >= 0,
+             f"shield_override_penalty must be finite and >= 0 (got {self.shield_override_penalty})")
         need(self.image in ("", "depth", "rgbd"), f"image must be '', 'depth' or 'rgbd' (got '{self.image}')")
         need(0 < self.gamma < 1, "gamma must be in (0, 1)")
         need(self.lr > 0 and self.batch_size >= 1, "lr > 0 and batch_size >= 1")

@@ -44,6 +44,10 @@ class TrainingShield:
         n = int(env.n_envs)
         self.vec = VecShield(actions, shield_params(robot), n, period_s)
         self.free = np.arange(n) >= round(float(fraction) * n)  # (N,) rows that act without the shield
+        self.ok = np.ones((n, len(self.vec.actions)), dtype=bool)  # the last candidates() call's admissible masks
+        #: after act(): (N,) the greedy rows' unshielded argmax where the shield did not admit it, else -1
+        #: (HDLRMConfig.shield_override_penalty turns these into punished transitions)
+        self.blocked = np.full(n, -1, dtype=np.int64)
         self.decisions = 0
         self.overrides = 0  # greedy decisions whose action differs from the unshielded argmax
         self.fallbacks = 0  # no admissible action
@@ -54,6 +58,7 @@ class TrainingShield:
         if ended is not None and ended.any():
             self.vec.reset_tracks(np.asarray(ended, dtype=bool))  # a mask (integer arrays are indices there)
         ok = self.vec.admissible(self.env.raw_observation(), ~self.free)  # free rows: no shield cycle
+        self.ok = ok
         self.fallbacks += int(np.count_nonzero(~ok.any(axis=1)))
         cand = self.vec.candidates(ok)
         cand[~cand.any(axis=1)] = True  # brake_turn with no in-place entry: the table has no brake; any action
@@ -67,8 +72,10 @@ class TrainingShield:
         explore = rng.random(n) < epsilon
         random_cand = np.where(cand, rng.random((n, n_a)), -1.0).argmax(axis=1)
         actions = np.where(explore, random_cand, greedy).astype(np.int64)
+        best = q.argmax(axis=1)
+        self.blocked = np.where(~explore & ~self.ok[np.arange(n), best], best, -1)
         self.decisions += n
-        self.overrides += int(np.count_nonzero(~explore & (greedy != q.argmax(axis=1))))
+        self.overrides += int(np.count_nonzero(~explore & (greedy != best)))
         return actions
 
     def rates(self) -> dict[str, float]:

@@ -301,6 +301,15 @@ class Trainer:
                         obs = {**obs, MASK_KEY: cand}
                         s_next = {**s_next, MASK_KEY: target_mask}
                 self.replay.add(*nstep.push(obs, actions, reward, s_next, term, trunc))
+                if shield is not None and cfg.shield_override_penalty > 0:
+                    # shielding with punishment: the greedy action the shield did not admit, as a transition
+                    # that ends with -penalty (discount 0, so its s' is never read)
+                    rows = np.flatnonzero(shield.blocked >= 0)
+                    if len(rows):
+                        o = {k: v[rows] for k, v in obs.items()}
+                        self.replay.add(o, shield.blocked[rows], np.full(len(rows), -cfg.shield_override_penalty,
+                                                                         np.float32), o,
+                                        np.zeros(len(rows), np.float32))
                 ep_ret += reward
                 ep_len += 1
                 if done.any():

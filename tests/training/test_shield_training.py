@@ -185,3 +185,42 @@ def test_masks_round_trip_through_the_replay_buffer_as_bool() -> None:
 def test_unknown_mode_is_a_config_error() -> None:
     with pytest.raises(ConfigError, match="shield_training"):
         dataclasses.replace(HDLRMConfig(), shield_training="on").validate()
+
+
+def test_blocked_greedy_actions_are_reported_for_punishment() -> None:
+    """TrainingShield.blocked: a greedy row whose argmax the shield did not admit names that argmax; an
+    admitted argmax, an exploring row and a free row name -1."""
+    cfg = HDLRMConfig()
+    straight = cfg.actions.index((0.8, 0.0))
+    sh = TrainingShield(_RawEnv(), cfg.actions, cfg.control_period_s)
+    cand = sh.candidates()
+    q = np.zeros((2, len(cfg.actions)))
+    q[:, straight] = 10.0
+    sh.act(q, cand, 0.0, np.random.default_rng(0))
+    assert sh.blocked.tolist() == [straight, -1]  # robot 0 faces the wall, robot 1 is in the open
+    sh.act(q, cand, 1.0, np.random.default_rng(0))
+    assert sh.blocked.tolist() == [-1, -1]  # exploring: the random candidate is what the agent chose
+    env = _RawEnv()
+    env.ranges = np.stack([env.ranges[0], env.ranges[0]])
+    half = TrainingShield(env, cfg.actions, cfg.control_period_s, fraction=0.5)
+    half.act(q, half.candidates(), 0.0, np.random.default_rng(0))
+    assert half.blocked.tolist() == [straight, -1]  # the free robot takes its argmax: nothing to punish
+
+
+def test_shield_override_penalty_adds_terminal_punished_transitions(tmp_path) -> None:
+    """With the penalty, the replay holds, besides the taken transitions, one per blocked greedy action: that
+    action, reward -penalty, discount 0; without it, none (every stored reward is the simulator's)."""
+    pen = 7.25  # no simulator reward is exactly this
+    runs = {}
+    for name, p in (("on", pen), ("off", 0.0)):
+        cfg = small_cfg(shield_training="act", shield_override_penalty=p, eps_start=0.0, eps_end=0.0)
+        tr = Trainer(cfg, tmp_path / name, tensorboard=False, progress=False)
+        tr.train()
+        runs[name] = tr
+    on, off = runs["on"].replay, runs["off"].replay
+    punished = on.rewards[: len(on)] == -pen
+    assert punished.any() and (on.discounts[: len(on)][punished] == 0).all()
+    assert len(on) > len(off)  # the extra transitions
+    assert not (off.rewards[: len(off)] == -pen).any()
+    with pytest.raises(ConfigError, match="shield_override_penalty"):
+        HDLRMConfig(shield_override_penalty=-1.0).validate()

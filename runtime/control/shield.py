@@ -204,8 +204,16 @@ class SafetyShield:
         self._xy1 = np.ones((3, n_t * n_a))
         self._xy = self._xy1[:2].reshape(2, n_t, n_a)
         self._xx = np.empty((2, n_t * n_a))
-        self._norm2 = np.empty(n_t * n_a)  # |X|^2
+        # -|X|^2: a rollout point violates a static point when min_i(rows_i . [x, y, 1]) < -|X|^2, the same
+        # comparison as min + |X|^2 < 0 (a sum of two doubles rounds to zero only when it is zero), one call less
+        self._neg_norm2 = np.empty(n_t * n_a)
         self._traj = np.empty((n_t, n_a), complex)  # the same points as x + iy, for the moving discs
+        # the first k_static steps' columns, as views made once (the admissibility check's operands)
+        self._xy1_static = self._xy1[:, : self._k_static * n_a]
+        self._neg_norm2_static = self._neg_norm2[: self._k_static * n_a]
+        self._t_static = float(self.t[self._k_static - 1]) if self._k_static else 0.0
+        self._reach_static = p.margin_m + p.robot_radius_m  # a static point's violation distance (centre)
+        self._reach_static2 = self._reach_static * self._reach_static
         # passive rollouts (moving_rule): the first step as in the hold rollout, then speed and yaw rate fall to
         # zero at the acceleration limits: |vw_k| = max(|vw_0| - limit (t_k - t_0), 0)
         self._brake_drop = np.stack([p.accel_max_mps2 * (self._tcol - self.dt),
@@ -224,11 +232,13 @@ class SafetyShield:
         self._action_list = [(float(v), float(w)) for v, w in self.actions]
         self._geom: dict[tuple[int, float, float], _ScanLayout] = {}
         self._none_c, self._none_r, self._no_mask = np.zeros(0, complex), np.zeros(0), np.zeros(0, bool)
+        self._no_rows = np.zeros((0, 3))
+        self._n_actions = n_a
+        self._all_ok = np.ones(n_a, bool)  # copied, never handed out
         # the last cycle's static sectors within reach (None: none that can violate), their point rows, the
         # squared violation distance and the moving discs' (T, A) violations: the on-demand fallback ranking
         self._last_near: np.ndarray | None = None
         self._last_rows = np.zeros((0, 3))
-        self._last_reach2 = -1.0
         self._last_mviol: np.ndarray | None = None
         self._steps_clear: np.ndarray | None = np.full(n_a, n_t, dtype=np.int64)
         self._min_clearance: np.ndarray | None = np.full(n_a, np.inf)
@@ -237,8 +247,14 @@ class SafetyShield:
         self._last_geom: _ScanLayout | None = None
         self._last_discs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._last_mover_mask: np.ndarray | None = None  # (sectors,) the last cycle's sectors of tracked movers
-        self._v0w0 = (0.0, 0.0)  # the last cycle's measured (v, omega), and whether its rollouts are computed
-        self._rolled_out = False
+        self._v0w0 = (0.0, 0.0)  # the last cycle's measured (v, omega)
+        # the (v, omega) the rollout buffers (and the complex copy _traj) hold, None: not computed. The rollouts
+        # depend on nothing else, so a cycle whose measured velocity equals the last computed one's (a robot at
+        # rest, the simulators holding an action at its target speed) reuses them. -0.0 == 0.0 here, and both
+        # give the same rollouts bit for bit (x + -0.0 = x, 0 - -0.0 = 0).
+        self._rollout_vw: tuple[float, float] | None = None
+        self._traj_vw: tuple[float, float] | None = None
+        self._rf_min = math.inf  # the last cycle's nearest sector range (nan if a range is nan)
         self.reset()
 
     def reset(self) -> None:
@@ -270,11 +286,15 @@ class SafetyShield:
         p = self.p
         n = rf.size
         brk = g.breaks  # (n + 1,): brk[0] and brk[n] stay True, so its nonzeros are the starts and then n
-        jump = rf[1:] - rf[:-1]
+        if rf is g.rf:  # the cycle's buffer: its views are made
+            jump = np.subtract(g.rf_next, g.rf_prev, out=g.jump)
+            tol = np.multiply(g.rf_next, 0.05, out=g.tol)
+        else:
+            jump = rf[1:] - rf[:-1]
+            tol = rf[1:] * 0.05
         np.abs(jump, out=jump)
-        tol = rf[1:] * 0.05
         tol += p.segment_jump_m
-        np.greater(jump, tol, out=brk[1:n])
+        np.greater(jump, tol, out=g.inner_breaks)
         bounds = brk.nonzero()[0]
         starts = bounds[:-1]
         counts = bounds[1:] - starts
@@ -340,7 +360,7 @@ class SafetyShield:
 
     # --- the cycle -------------------------------------------------------------------------------------
     def _rollouts(self, v0: float, w0: float) -> None:
-        """Every action's rollout points into self._xy1 / self._xy ((2, T, A) view) and |X|^2 into _norm2."""
+        """Every action's rollout points into self._xy1 / self._xy ((2, T, A) view) and -|X|^2 into _neg_norm2."""
         vw0 = self._vw0
         vw0[0, 0, 0] = v0
         vw0[1, 0, 0] = w0
@@ -355,7 +375,8 @@ class SafetyShield:
         cs *= vw[0]
         np.matmul(self._position_sum, cs, out=self._xy)
         xx = np.multiply(self._xy1[:2], self._xy1[:2], out=self._xx)
-        np.add(xx[0], xx[1], out=self._norm2)
+        neg = np.add(xx[0], xx[1], out=self._neg_norm2)
+        np.negative(neg, out=neg)
 
     def admissible(self, ranges: np.ndarray, angle_min: float, angle_increment: float, v0: float, w0: float,
                    pose: tuple[float, float, float] = (0.0, 0.0, 0.0), t: float = 0.0) -> tuple[np.ndarray, int]:
@@ -364,60 +385,73 @@ class SafetyShield:
         r = np.asarray(ranges)
         g = self._geometry(r.size, angle_min, angle_increment)
         k = g.pool
-        if k > 1:  # min-pool k neighbouring beams: a pairwise tree of strided minima (no reshape().min(axis=1))
+        if k == 4:  # the shipped LiDAR (720 beams into 180 sectors): the tree below, written out
+            r = np.minimum(np.minimum(r[0::4], r[1::4]), np.minimum(r[2::4], r[3::4]))
+        elif k > 1:  # min-pool k neighbouring beams: a pairwise tree of strided minima (no reshape().min(axis=1))
             views = [r[j::k] for j in range(k)]
             while len(views) > 1:
                 odd = views[-1:] if len(views) % 2 else []
                 views = [np.minimum(views[j], views[j + 1]) for j in range(0, len(views) - 1, 2)] + odd
             r = views[0]
-        # +inf (no return) -> far but finite (no inf * 0 = nan below); float64 whatever the scan's dtype
-        rf = np.minimum(r, _NO_RETURN, dtype=np.float64)
+        # +inf (no return) -> far but finite (no inf * 0 = nan below); float64 whatever the scan's dtype; into the
+        # layout's buffer, whose views (neighbour differences, the point rows) are made once
+        rf = np.minimum(r, _NO_RETURN, out=g.rf, dtype=np.float64)
         near = rf < self.reach
+        # the nearest sector decides, without a pass over the sectors each, whether anything is near, whether a
+        # point is inside its reach (below), whether escape can apply, and the cull; nan (a nan range) is never
+        # taken for "nothing there": every test below on it falls through to the general path
+        rf_min = float(np.minimum.reduce(rf))
+        self._rf_min = rf_min
         n_moving = 0
         mz = mvel = mrad = self._none_c
         self._last_mover_mask = None
+        near_is_reach = True  # near is exactly rf < reach (a tracked segment's points were not taken out)
         if p.track_moving:
-            mz, mvel, mrad, mask = self._moving(g, rf, rf * g.direction, pose, t)
+            mz, mvel, mrad, mask = self._moving(g, rf, np.multiply(rf, g.direction, out=g.z), pose, t)
             n_moving = len(mz)
             if n_moving:
                 self._last_mover_mask = mask
             if n_moving and not p.moving_points_static:
                 near &= ~mask  # the old rule: a tracked segment's points only as its predicted disc
+                near_is_reach = False
         # the rollouts are computed when something is near enough to need them (often nothing is)
-        self._rolled_out = False
         self._v0w0 = (v0, w0)
-        n_a = len(self.actions)
-        ok = np.ones(n_a, bool)
-        reach_s = p.margin_m + p.robot_radius_m
-        reach_s2 = -1.0
-        if near.any():
+        ok = self._all_ok.copy()
+        reach_s = self._reach_static
+        any_near = rf_min < self.reach if near_is_reach and rf_min == rf_min else bool(near.any())
+        if any_near:
             rows = g.point_rows  # (sectors, 3): [-2 px, -2 py, |p|^2 - reach_i^2] of every sector's point
-            np.multiply(rf[:, None], g.neg2_unit, out=rows[:, :2])
+            np.multiply(g.rf_col, g.neg2_unit, out=g.rows_xy)
             # a static violation is a centre distance below the point's own reach: the robot radius + the
             # margin, or, for a point already inside that, its present distance - 1 cm (it must not come
             # closer; moving away is allowed). Per point, so one point already too close (or an invalid beam
             # the loop turned into a point at range_min) does not relax the check against every other point.
             # Folded into the last column, compared squared: |x - p|^2 - reach_i^2 < 0.
+            last = np.multiply(rf, rf, out=g.rows_c)
             if n_moving and self._moving_margin < p.margin_m:  # tracked people's points: their own margin
                 reach_i = np.minimum(rf - 0.01, np.where(mask, self._moving_margin + p.robot_radius_m, reach_s))
+                last -= np.where(reach_i > 0, reach_i * reach_i, -1.0)  # <= 0: no distance can be below it
+            elif rf_min - 0.01 >= reach_s:  # no point inside reach_s + 1 cm (most cycles): every reach_i is reach_s
+                last -= self._reach_static2
             else:
                 reach_i = np.minimum(rf - 0.01, reach_s)
-            reach2_i = np.where(reach_i > 0, reach_i * reach_i, -1.0)  # <= 0: no distance can be below it
-            np.multiply(rf, rf, out=rows[:, 2])
-            rows[:, 2] -= reach2_i
-            reach_s2 = 0.0
+                last -= np.where(reach_i > 0, reach_i * reach_i, -1.0)
         ks = self._k_static
-        self._last_near = near if reach_s2 >= 0 else None
-        if self._last_near is not None and ks:
+        self._last_near = near if any_near else None
+        if any_near and ks:
             # for the admissibility check only points the first ks steps can come close to matter: the robot
             # travels at most max(|v0|, table max) * t there, so farther points cannot violate (exact cull)
-            cull = (max(abs(v0), self._v_table_max) * float(self.t[ks - 1]) + reach_s) * (1 + 1e-9) + 1e-9
-            pts = rows[near & (rf < cull)] if cull < self.reach else rows[near]
+            cull = (max(abs(v0), self._v_table_max) * self._t_static + reach_s) * (1 + 1e-9) + 1e-9
+            if cull >= self.reach:
+                pts = rows[near]
+            elif rf_min >= cull:  # nothing that close
+                pts = self._no_rows
+            else:  # rf < cull < reach is inside near unless movers' points were taken out of it
+                pts = rows[rf < cull] if near_is_reach else rows[near & (rf < cull)]
             if len(pts):
                 self._ensure_rollouts()
-                d2 = np.minimum.reduce(pts @ self._xy1[:, : ks * n_a], axis=0)
-                d2 += self._norm2[: ks * n_a]
-                ok = ~np.logical_or.reduce((d2 < 0.0).reshape(ks, n_a), axis=0)
+                d2 = np.minimum.reduce(pts @ self._xy1_static, axis=0)  # |X - p|^2 - reach^2 - |X|^2, nearest p
+                ok = ~np.logical_or.reduce((d2 < self._neg_norm2_static).reshape(ks, self._n_actions), axis=0)
         mviol = None
         if n_moving:
             gap = np.abs(mz) - mrad  # (K,) each disc's centre distance minus its radius, now
@@ -426,30 +460,30 @@ class SafetyShield:
             # (an exact cull, like the static one)
             travel = max(abs(v0), self._v_table_max) * p.horizon_s
             keep = gap - np.abs(mvel) * p.horizon_s < (travel + p.robot_radius_m + p.margin_m) * (1 + 1e-9) + 1e-9
-            if keep.any():
+            n_keep = int(np.count_nonzero(keep))
+            if n_keep:
                 self._ensure_rollouts()
-                if not keep.all():
-                    mz, mvel, mrad = mz[keep], mvel[keep], mrad[keep]
-                traj = self._traj
-                traj.real = self._xy[0]
-                traj.imag = self._xy[1]
+                if n_keep < len(keep):
+                    mz, mvel, mrad, gap = mz[keep], mvel[keep], mrad[keep], gap[keep]
                 # constant-velocity discs along the horizon, laid out (K, T, A): the minimum over the discs is
                 # then an elementwise minimum of K (T, A) planes, not a reduction along a short last axis
                 mpos = mvel[:, None] * self.t
                 mpos += mz[:, None]  # (K, T)
-                dm = np.abs(traj - mpos[:, :, None])
+                dm = np.abs(self._trajectory() - mpos[:, :, None])
                 # each disc's own threshold: the margin, or its present clearance - 1 cm when already closer
-                thr_k = (gap if keep.all() else gap[keep]) - (p.robot_radius_m + 0.01)
+                thr_k = gap - (p.robot_radius_m + 0.01)
                 np.minimum(thr_k, self._moving_margin, out=thr_k)
-                dm -= (mrad + p.robot_radius_m + thr_k)[:, None, None]
-                # people keep coming after the robot stops: they are checked over the longer ttc_moving_min_s
-                mviol = np.minimum.reduce(dm, axis=0) < 0.0
+                reach_k = mrad + p.robot_radius_m + thr_k
+                # people keep coming after the robot stops: they are checked over the longer ttc_moving_min_s.
+                # |X - c| - reach < 0 as |X - c| < reach (the same test, one call less); a distance is nan only
+                # where the rollout point is, for every disc alike, so "some disc" equals "the nearest disc"
+                mviol = np.logical_or.reduce(dm < reach_k[:, None, None], axis=0)
                 hold_ok = (~np.logical_or.reduce(mviol[: self._k_moving], axis=0) if self._k_moving
-                           else np.ones(n_a, bool))
+                           else self._all_ok)
                 passive = p.moving_rule == "passive" or (
-                    p.moving_rule == "hold_then_passive" and not (ok & hold_ok & self._drives).any())
-                ok &= self._passive_ok(mpos, mrad + p.robot_radius_m + thr_k) if passive else hold_ok
-        self._last_rows, self._last_reach2, self._last_mviol = g.point_rows, reach_s2, mviol
+                    p.moving_rule == "hold_then_passive" and not np.count_nonzero(ok & hold_ok & self._drives))
+                ok &= self._passive_ok(mpos, reach_k) if passive else hold_ok
+        self._last_rows, self._last_mviol = g.point_rows, mviol
         self._last_rf, self._last_geom = rf, g
         self._last_discs = (mz, mvel, mrad) if mviol is not None else None
         self._steps_clear = None
@@ -513,38 +547,45 @@ class SafetyShield:
             np.multiply(rf[:, None], g.neg2_unit[self._last_near], out=rows[:, :2])
             np.multiply(rf, rf, out=rows[:, 2])
             d2 = np.minimum.reduce(rows @ self._xy1, axis=0)  # |X - p|^2 - |X|^2, nearest point per rollout point
-            d2 += self._norm2
+            d2 -= self._neg_norm2
             np.maximum(d2, 0.0, out=d2)
             clear = np.sqrt(d2.reshape(n_t, n_a).min(axis=0)) - p.robot_radius_m
             self._static_min_clearance = clear.copy()
         if self._last_discs is not None:
             self._ensure_rollouts()
             mz, mvel, mrad = self._last_discs
-            traj = self._traj
-            traj.real = self._xy[0]
-            traj.imag = self._xy[1]
             mpos = mvel[:, None] * self.t
             mpos += mz[:, None]
-            dm = np.abs(traj - mpos[:, :, None])
+            dm = np.abs(self._trajectory() - mpos[:, :, None])
             dm -= (mrad + p.robot_radius_m)[:, None, None]
             np.minimum(clear, np.minimum.reduce(np.minimum.reduce(dm, axis=0), axis=0), out=clear)
         return clear
 
     def _ensure_rollouts(self) -> None:
-        if not self._rolled_out:
+        """The rollouts of the last cycle's measured (v, omega) in the buffers (computed unless they hold them)."""
+        if self._rollout_vw != self._v0w0:
             self._rollouts(*self._v0w0)
-            self._rolled_out = True
+            self._rollout_vw = self._v0w0
+
+    def _trajectory(self) -> np.ndarray:
+        """(T, A) complex: the rollout points as x + iy (the moving discs' operand), after _ensure_rollouts."""
+        traj = self._traj
+        if self._traj_vw != self._rollout_vw:
+            traj.real = self._xy[0]
+            traj.imag = self._xy[1]
+            self._traj_vw = self._rollout_vw
+        return traj
 
     def _compute_steps_clear(self) -> np.ndarray:
-        n_a, n_t = len(self.actions), self.p.steps
-        viol = np.zeros((n_t, n_a), bool)
+        n_a, n_t = self._n_actions, self.p.steps
+        viol = self._last_mviol
         if self._last_near is not None:
             self._ensure_rollouts()
             d2 = np.minimum.reduce(self._last_rows[self._last_near] @ self._xy1, axis=0)
-            d2 += self._norm2
-            viol |= (d2 < 0.0).reshape(n_t, n_a)
-        if self._last_mviol is not None:
-            viol |= self._last_mviol
+            static = (d2 < self._neg_norm2).reshape(n_t, n_a)  # the admissibility check's test, whole horizon
+            viol = static if viol is None else static | viol
+        if viol is None:
+            return np.full(n_a, n_t, dtype=np.int64)
         return np.where(viol.any(axis=0), viol.argmax(axis=0), n_t)
 
     def select(self, q: np.ndarray, ranges: np.ndarray, angle_min: float, angle_increment: float, v0: float,
@@ -599,7 +640,10 @@ class SafetyShield:
         for hundreds of cycles (docs/shield.md). Static points only; computed only inside the margin."""
         p = self.p
         near, g = self._last_near, self._last_geom
-        if not p.escape or near is None or g is None or not ok.any():
+        # the nearest sector outside the margin (most cycles): no point to escape from (min over all sectors
+        # <= min over those selected below)
+        if not p.escape or near is None or g is None or self._rf_min - p.robot_radius_m >= p.margin_m \
+                or not ok.any():
             return ok
         # points inside the disc footprint are left out: no surface can be there without a collision, but the
         # runtime loop turns invalid beams into points at range_min, and escaping those would override the
@@ -620,7 +664,7 @@ class SafetyShield:
         np.multiply(rf, rf, out=rows[:, 2])
         cols = slice((k - 1) * n_a, k * n_a)  # every action's rollout point at the end of the window
         d2 = np.minimum.reduce(rows @ self._xy1[:, cols], axis=0)
-        d2 += self._norm2[cols]
+        d2 -= self._neg_norm2[cols]
         clear = np.sqrt(np.maximum(d2, 0.0)) - p.robot_radius_m
         out: np.ndarray = ok & (clear >= p.margin_m)
         if out.any():
@@ -639,10 +683,10 @@ class SafetyShield:
         resets."""
         if not self.p.hold_turn:
             return cand
-        w = self.actions[:, 1]
-        if not cand.any() or bool((cand & (self.actions[:, 0] != 0.0)).any()):
+        if np.count_nonzero(cand & self._drives) or not np.count_nonzero(cand):
             self._turn = 0.0
             return cand
+        w = self.actions[:, 1]
         if self._turn == 0.0:
             self._turn = float(np.sign(w[int(np.where(cand, q, -np.inf).argmax())]))
             return cand
@@ -663,6 +707,16 @@ class _ScanLayout:
         self.neg2_unit = -2.0 * np.stack([self.direction.real, self.direction.imag], axis=1)  # (m, 2)
         self.point_rows = np.empty((m, 3))
         self.breaks = np.ones(m + 1, bool)
+        # per-cycle buffers and their views, made once (a view costs about as much as a small ufunc call)
+        self.rf = np.empty(m)  # pooled ranges
+        self.z = np.empty(m, complex)  # sector points x + iy
+        self.rf_col = self.rf[:, None]
+        self.rf_next, self.rf_prev = self.rf[1:], self.rf[:-1]
+        self.jump = np.empty(m - 1)
+        self.tol = np.empty(m - 1)
+        self.inner_breaks = self.breaks[1:m]
+        self.rows_xy = self.point_rows[:, :2]
+        self.rows_c = self.point_rows[:, 2]
 
 
 #: Observation key of the cycle time (s), optional; without it the shield counts control periods.

@@ -8,6 +8,7 @@ tag upstream/0.2.10 (Jazzy, commit 70d155975adf9b2a1a920c02b247d9f2b6e6467f), pl
 
 from __future__ import annotations
 
+import logging
 import threading
 
 import pytest
@@ -238,9 +239,11 @@ def test_humble_publisher_samples_are_received_in_both_attachment_layouts(layout
         assert got2[-1].attachment == att
 
 
-def test_publish_humble_type_hash_config_defaults_false_and_reaches_the_runtime_publications(tmp_path) -> None:
+def test_publish_humble_type_hash_config_defaults_false_and_reaches_the_runtime_publications(
+        tmp_path, caplog: pytest.LogCaptureFixture) -> None:
     """zenoh.publish_humble_type_hash through RuntimeConfig -> ZenohRuntime: hdlrm/status goes out on the key a
-    Humble `ros2 topic echo /hdlrm/status` subscribes to."""
+    Humble `ros2 topic echo /hdlrm/status` subscribes to, and the ready line says the switch is on."""
+    caplog.set_level(logging.INFO, logger="hdlrm.runtime")
     from hdlrm.runtime.node import ZenohRuntime
     from hdlrm.runtime.policies.onnx_q import OnnxPolicy
 
@@ -269,6 +272,12 @@ def test_publish_humble_type_hash_config_defaults_false_and_reaches_the_runtime_
             assert wait_until(lambda: bool(statuses), 10.0)
             text, att = statuses[-1]
             assert text.startswith("{") and att is not None and len(att) == ATTACHMENT_SIZE
+
+            def ready() -> list[str]:  # logged right after the threads start: may come after the first status
+                return [r.getMessage() for r in list(caplog.records) if r.getMessage().startswith("runtime ready")]
+
+            assert wait_until(lambda: bool(ready()), 10.0)
+            assert "publish_humble_type_hash on (our keys carry TypeHashNotSupported" in ready()[0]
     finally:
         stop.set()
         th.join(10)

@@ -83,6 +83,11 @@ CLEARANCE_TIE_M = 0.002
 
 _NO_RETURN = 1.0e3  # m: where a sector without a return is put (beyond every reach)
 
+#: m^2: |X - p|^2 - reach^2 values this close to zero are recomputed in the product of the admissibility check's
+#: shape before they rank the fallback (SafetyShield._static_violations); rounding differences between products of
+#: different shapes are ~1e-14 here
+STATIC_TIE = 1e-9
+
 #: s: obstacle tracks older than this are dropped. The tracker matches each cycle's segments to the previous
 #: cycle's only; when the previous cycle is more than this before the current one (the loop skipped the
 #: shield during a stop, stale inputs, no goal), its tracks and velocities are forgotten and every segment
@@ -211,6 +216,11 @@ class SafetyShield:
         # the first k_static steps' columns, as views made once (the admissibility check's operands)
         self._xy1_static = self._xy1[:, : self._k_static * n_a]
         self._neg_norm2_static = self._neg_norm2[: self._k_static * n_a]
+        self._xy1_late = self._xy1[:, self._k_static * n_a:]  # the steps after them (the fallback's ranking)
+        self._neg_norm2_late = self._neg_norm2[self._k_static * n_a:]
+        self._static_first: tuple[np.ndarray, np.ndarray] | None = None
+        self._static_vals = np.empty(n_t * n_a)
+        self._violations = np.ones((n_t + 1, n_a), bool)  # steps_clear's buffer: rows 0..T-1 written per call
         self._t_static = float(self.t[self._k_static - 1]) if self._k_static else 0.0
         self._reach_static = p.margin_m + p.robot_radius_m  # a static point's violation distance (centre)
         self._reach_static2 = self._reach_static * self._reach_static
@@ -438,6 +448,7 @@ class SafetyShield:
                 last -= np.where(reach_i > 0, reach_i * reach_i, -1.0)
         ks = self._k_static
         self._last_near = near if any_near else None
+        self._static_first = None  # the check's per-step nearest values, when it ran on points
         if any_near and ks:
             # for the admissibility check only points the first ks steps can come close to matter: the robot
             # travels at most max(|v0|, table max) * t there, so farther points cannot violate (exact cull)
@@ -451,7 +462,9 @@ class SafetyShield:
             if len(pts):
                 self._ensure_rollouts()
                 d2 = np.minimum.reduce(pts @ self._xy1_static, axis=0)  # |X - p|^2 - reach^2 - |X|^2, nearest p
-                ok = ~np.logical_or.reduce((d2 < self._neg_norm2_static).reshape(ks, self._n_actions), axis=0)
+                viol_first = d2 < self._neg_norm2_static
+                ok = ~np.logical_or.reduce(viol_first.reshape(ks, self._n_actions), axis=0)
+                self._static_first = (d2, viol_first)
         mviol = None
         if n_moving:
             gap = np.abs(mz) - mrad  # (K,) each disc's centre distance minus its radius, now
@@ -578,15 +591,46 @@ class SafetyShield:
 
     def _compute_steps_clear(self) -> np.ndarray:
         n_a, n_t = self._n_actions, self.p.steps
-        viol = self._last_mviol
+        mviol = self._last_mviol
+        if self._last_near is None and mviol is None:
+            return np.full(n_a, n_t, dtype=np.int64)
+        viol = self._violations  # (T + 1, A), the last row True: argmax is the first violation or T (none)
         if self._last_near is not None:
             self._ensure_rollouts()
-            d2 = np.minimum.reduce(self._last_rows[self._last_near] @ self._xy1, axis=0)
-            static = (d2 < self._neg_norm2).reshape(n_t, n_a)  # the admissibility check's test, whole horizon
-            viol = static if viol is None else static | viol
-        if viol is None:
-            return np.full(n_a, n_t, dtype=np.int64)
-        return np.where(viol.any(axis=0), viol.argmax(axis=0), n_t)
+            self._static_violations(viol[:n_t])
+            if mviol is not None:
+                viol[:n_t] |= mviol
+        else:
+            viol[:n_t] = mviol
+        steps: np.ndarray = viol.argmax(axis=0)
+        return steps
+
+    def _static_violations(self, out: np.ndarray) -> None:
+        """Into ``out`` (T, A): the rollout points that violate a static point within reach (the admissibility
+        check's test over the whole horizon), after a cycle with points near.
+
+        The first k_static steps are the admissibility check's (a point it culled cannot violate there); only
+        the later steps are computed, against every near point: a fifth of the product the whole horizon needs.
+        Products of other shapes give the same values to within a few ulps, not always bit for bit (a BLAS
+        picks its kernel by shape), so where a value is within STATIC_TIE of its threshold the whole horizon is
+        computed as one product instead, as before the split: a rounding cannot flip a step."""
+        n_a, n_t, ks = self._n_actions, self.p.steps, self._k_static
+        assert self._last_near is not None
+        rows = self._last_rows[self._last_near]
+        if 0 < ks < n_t:
+            vals = self._static_vals  # min_p (|X - p|^2 - reach_p^2) - |X|^2 per rollout point
+            first = self._static_first
+            if first is None:
+                vals[: ks * n_a] = np.inf  # no point within the first steps' reach
+            else:
+                vals[: ks * n_a] = first[0]
+            np.minimum.reduce(rows @ self._xy1_late, axis=0, out=vals[ks * n_a:])
+            vals -= self._neg_norm2  # |X - p|^2 - reach_p^2 of the nearest point (a violation: < 0)
+            if float(np.minimum.reduce(np.abs(vals))) > STATIC_TIE:
+                np.less(vals.reshape(n_t, n_a), 0.0, out=out)
+                return
+        d2 = np.minimum.reduce(rows @ self._xy1, axis=0)
+        np.less(d2.reshape(n_t, n_a), self._neg_norm2.reshape(n_t, n_a), out=out)
 
     def select(self, q: np.ndarray, ranges: np.ndarray, angle_min: float, angle_increment: float, v0: float,
                w0: float, pose: tuple[float, float, float] = (0.0, 0.0, 0.0), t: float = 0.0) -> ShieldDecision:

@@ -191,24 +191,32 @@ class SafetyShield:
         self._k_moving = int(np.searchsorted(self.t, p.ttc_moving_min_s - 1e-9))
         # rollout tables, (2, T, A): row 0 forward speed, row 1 yaw rate. A step's speed approaches the action's
         # target at the acceleration limit: v0 + clip(target - v0, -a t, a t); only v0, w0 change per cycle.
-        self._target = np.empty((2, n_t, n_a))
-        self._target[0] = self.actions[:, 0]
-        self._target[1] = self.actions[:, 1]
-        self._limit = np.stack([p.accel_max_mps2 * self._tcol, p.alpha_max_radps2 * self._tcol])  # (2, T, 1)
+        # Laid out (2, T * A), the limits written out in full: an operand broadcast along the short action axis
+        # costs a ufunc a loop per step.
+        target = np.empty((2, n_t, n_a))
+        target[0] = self.actions[:, 0]
+        target[1] = self.actions[:, 1]
+        self._target = target.reshape(2, n_t * n_a)
+        limit = np.stack([p.accel_max_mps2 * self._tcol, p.alpha_max_radps2 * self._tcol])  # (2, T, 1)
+        self._limit = np.broadcast_to(limit, (2, n_t, n_a)).reshape(2, n_t * n_a).copy()
         self._neg_limit = -self._limit
-        self._vw0 = np.zeros((2, 1, 1))
-        self._vw = np.empty((2, n_t, n_a))
+        self._vw0 = np.zeros((2, 1))
+        self._vw_flat = np.empty((2, n_t * n_a))
+        self._vw = self._vw_flat.reshape(2, n_t, n_a)  # the same memory, (2, T, A)
+        self._v_steps, self._w_steps = self._vw[0], self._vw[1]
         # prefix sums as matrix products over the step axis: midpoint heading dt (sum_{j<=k} w_j - w_k / 2), and
         # position dt sum_{j<=k} v_j (cos, sin)(heading_j)
         lower = np.tril(np.ones((n_t, n_t)))
         self._heading_sum = self.dt * (lower - 0.5 * np.eye(n_t))
         self._position_sum = self.dt * lower
         self._cos_sin = np.empty((2, n_t, n_a))
+        self._cos, self._sin = self._cos_sin[0], self._cos_sin[1]
         # every rollout point as a column [x, y, 1] (step-major: the first k * A columns are the first k steps),
         # so that |X - p|^2 - |X|^2 = [-2 px, -2 py, |p|^2] . [x, y, 1] is one matrix product for all points
         self._xy1 = np.ones((3, n_t * n_a))
         self._xy = self._xy1[:2].reshape(2, n_t, n_a)
         self._xx = np.empty((2, n_t * n_a))
+        self._xy1_xy, self._xx_x, self._xx_y = self._xy1[:2], self._xx[0], self._xx[1]
         # -|X|^2: a rollout point violates a static point when min_i(rows_i . [x, y, 1]) < -|X|^2, the same
         # comparison as min + |X|^2 < 0 (a sum of two doubles rounds to zero only when it is zero), one call less
         self._neg_norm2 = np.empty(n_t * n_a)
@@ -372,20 +380,20 @@ class SafetyShield:
     def _rollouts(self, v0: float, w0: float) -> None:
         """Every action's rollout points into self._xy1 / self._xy ((2, T, A) view) and -|X|^2 into _neg_norm2."""
         vw0 = self._vw0
-        vw0[0, 0, 0] = v0
-        vw0[1, 0, 0] = w0
-        vw = np.subtract(self._target, vw0, out=self._vw)
+        vw0[0, 0] = v0
+        vw0[1, 0] = w0
+        vw = np.subtract(self._target, vw0, out=self._vw_flat)
         np.maximum(vw, self._neg_limit, out=vw)
         np.minimum(vw, self._limit, out=vw)
-        vw += vw0
-        heading = self._heading_sum @ vw[1]  # (T, A)
+        np.add(vw, vw0, out=vw)
+        heading = self._heading_sum @ self._w_steps  # (T, A)
         cs = self._cos_sin
-        np.cos(heading, out=cs[0])
-        np.sin(heading, out=cs[1])
-        cs *= vw[0]
+        np.cos(heading, out=self._cos)
+        np.sin(heading, out=self._sin)
+        np.multiply(cs, self._v_steps, out=cs)
         np.matmul(self._position_sum, cs, out=self._xy)
-        xx = np.multiply(self._xy1[:2], self._xy1[:2], out=self._xx)
-        neg = np.add(xx[0], xx[1], out=self._neg_norm2)
+        np.multiply(self._xy1_xy, self._xy1_xy, out=self._xx)
+        neg = np.add(self._xx_x, self._xx_y, out=self._neg_norm2)
         np.negative(neg, out=neg)
 
     def admissible(self, ranges: np.ndarray, angle_min: float, angle_increment: float, v0: float, w0: float,

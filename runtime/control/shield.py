@@ -48,10 +48,23 @@ the fallback (``fallback``) is
 
 numpy only, no per-beam or per-action Python loop (the only loop is over the few candidate segments when
 they are matched to the previous cycle's); ``bench/bench_shield.py`` measures a cycle. At these sizes (180
-sectors, 22 actions x 10 steps) numpy's per-call overhead, not arithmetic, is the cost, so a cycle is kept to
-few calls: the rollouts are one batched computation from tables built for the action table, static points are
-culled exactly to what the first ``ttc_min_s`` of any rollout can reach, moving discs to what can come near
-over the horizon, and the fallback's whole-horizon ranking (``steps_clear``) is computed only when needed.
+sectors, 22 actions x 10 steps) numpy's per-call overhead (~0.3-2 us a call, a view ~0.2 us), not
+arithmetic, is the cost, so a cycle is kept to few calls: the rollouts are one batched computation from tables
+built for the action table, static points are culled exactly to what the first ``ttc_min_s`` of any rollout
+can reach, moving discs to what can come near over the horizon, and the fallback's whole-horizon ranking
+(``steps_clear``) is computed only when needed, its first ``ttc_min_s`` taken from the admissibility check.
+The per-cycle buffers and their views are made once per scan layout; the nearest sector's range (one
+reduction) settles whether anything is near, whether a point is inside its own reach and whether ``escape``
+can apply; the rollouts are reused while the measured (v, omega) repeats (a robot at rest, the simulators
+holding an action at its target speed; odometry on a robot rarely repeats). None of this changes a decision:
+tests/runtime/test_shield_equivalence.py holds every output to a record written before it. Cost per cycle
+(SafetyShield.select, 720 beams, one core of the 2-core development machine at load ~2-3, the minimum of 5
+runs of each cycle): median 48-103 us over the eight worlds with a new measured velocity each cycle
+(structured 48, maze 51, semi 65, dynamic 68, hall 71, corridor 80, circle crossing 10/20 people 81/103), p99
+109-128 us; the slowest cycles are those that rank the fallback, track people and predict their discs at
+once. A single timed run adds the machine's noise (p99 ~120-340 us at that load). bench/bench_shield.py
+``--velocity-noise 0.01`` measures that case; without it the bench's constant velocity reuses the rollouts
+(~10 us less).
 """
 
 from __future__ import annotations
@@ -174,7 +187,8 @@ class SafetyShield:
     At these sizes numpy's per-call overhead (~0.5-2 us), not arithmetic, is what a cycle costs, so everything
     that depends only on the action table and the scan layout is built once here: the rollout tables
     (targets and acceleration bounds per step, the prefix-sum matrices that turn speeds into headings and
-    positions), the sector directions, and the buffers the cycle writes into."""
+    positions), the sector directions, and the buffers the cycle writes into. The rollouts of the last
+    measured (v, omega) stay in their buffers and are reused while it repeats."""
 
     def __init__(self, actions: np.ndarray | list[tuple[float, float]], params: ShieldParams | None = None):
         self.p = params or ShieldParams()

@@ -270,7 +270,6 @@ class SafetyShield:
         # the last cycle's static sectors within reach (None: none that can violate), their point rows, the
         # squared violation distance and the moving discs' (T, A) violations: the on-demand fallback ranking
         self._last_near: np.ndarray | None = None
-        self._last_rows = np.zeros((0, 3))
         self._last_mviol: np.ndarray | None = None
         self._steps_clear: np.ndarray | None = np.full(n_a, n_t, dtype=np.int64)
         self._min_clearance: np.ndarray | None = np.full(n_a, np.inf)
@@ -452,14 +451,15 @@ class SafetyShield:
         reach_s = self._reach_static
         any_near = rf_min < self.reach if near_is_reach and rf_min == rf_min else bool(near.any())
         if any_near:
-            rows = g.point_rows  # (sectors, 3): [-2 px, -2 py, |p|^2 - reach_i^2] of every sector's point
-            np.multiply(g.rf_col, g.neg2_unit, out=g.rows_xy)
+            # (3, sectors): [-2 px, -2 py, |p|^2 - reach_i^2] of every sector's point, a column each (three
+            # contiguous rows to write; the check gathers its points' columns into the (P, 3) rows it multiplies)
+            np.multiply(rf, g.neg2_unit_t, out=g.cols_xy)
             # a static violation is a centre distance below the point's own reach: the robot radius + the
             # margin, or, for a point already inside that, its present distance - 1 cm (it must not come
             # closer; moving away is allowed). Per point, so one point already too close (or an invalid beam
             # the loop turned into a point at range_min) does not relax the check against every other point.
             # Folded into the last column, compared squared: |x - p|^2 - reach_i^2 < 0.
-            last = np.multiply(rf, rf, out=g.rows_c)
+            last = np.multiply(rf, rf, out=g.cols_c)
             if n_moving and self._moving_margin < p.margin_m:  # tracked people's points: their own margin
                 reach_i = np.minimum(rf - 0.01, np.where(mask, self._moving_margin + p.robot_radius_m, reach_s))
                 last -= np.where(reach_i > 0, reach_i * reach_i, -1.0)  # <= 0: no distance can be below it
@@ -476,11 +476,11 @@ class SafetyShield:
             # travels at most max(|v0|, table max) * t there, so farther points cannot violate (exact cull)
             cull = (max(abs(v0), self._v_table_max) * self._t_static + reach_s) * (1 + 1e-9) + 1e-9
             if cull >= self.reach:
-                pts = rows[near]
+                pts = g.rows(near)
             elif rf_min >= cull:  # nothing that close
                 pts = self._no_rows
             else:  # rf < cull < reach is inside near unless movers' points were taken out of it
-                pts = rows[rf < cull] if near_is_reach else rows[near & (rf < cull)]
+                pts = g.rows(rf < cull if near_is_reach else near & (rf < cull))
             if len(pts):
                 self._ensure_rollouts()
                 d2 = np.minimum.reduce(pts @ self._xy1_static, axis=0)  # |X - p|^2 - reach^2 - |X|^2, nearest p
@@ -518,7 +518,7 @@ class SafetyShield:
                 passive = p.moving_rule == "passive" or (
                     p.moving_rule == "hold_then_passive" and not np.count_nonzero(ok & hold_ok & self._drives))
                 ok &= self._passive_ok(mpos, reach_k) if passive else hold_ok
-        self._last_rows, self._last_mviol = g.point_rows, mviol
+        self._last_mviol = mviol
         self._last_rf, self._last_geom = rf, g
         self._last_discs = (mz, mvel, mrad) if mviol is not None else None
         self._steps_clear = None
@@ -638,7 +638,8 @@ class SafetyShield:
         computed as one product instead, as before the split: a rounding cannot flip a step."""
         n_a, n_t, ks = self._n_actions, self.p.steps, self._k_static
         assert self._last_near is not None
-        rows = self._last_rows[self._last_near]
+        assert self._last_geom is not None
+        rows = self._last_geom.rows(self._last_near)
         if 0 < ks < n_t:
             vals = self._static_vals  # min_p (|X - p|^2 - reach_p^2) - |X|^2 per rollout point
             first = self._static_first
@@ -771,18 +772,24 @@ class _ScanLayout:
         angle = angle_min + inc * (np.arange(m) * k + 0.5 * (k - 1))
         self.direction = np.exp(1j * angle)  # (m,) e^{i angle}
         self.neg2_unit = -2.0 * np.stack([self.direction.real, self.direction.imag], axis=1)  # (m, 2)
-        self.point_rows = np.empty((m, 3))
+        self.neg2_unit_t = self.neg2_unit.T.copy()  # (2, m)
+        self.point_cols = np.empty((3, m))  # the cycle's point rows, as columns
         self.breaks = np.ones(m + 1, bool)
         # per-cycle buffers and their views, made once (a view costs about as much as a small ufunc call)
         self.rf = np.empty(m)  # pooled ranges
         self.z = np.empty(m, complex)  # sector points x + iy
-        self.rf_col = self.rf[:, None]
         self.rf_next, self.rf_prev = self.rf[1:], self.rf[:-1]
         self.jump = np.empty(m - 1)
         self.tol = np.empty(m - 1)
         self.inner_breaks = self.breaks[1:m]
-        self.rows_xy = self.point_rows[:, :2]
-        self.rows_c = self.point_rows[:, 2]
+        self.cols_xy = self.point_cols[:2]
+        self.cols_c = self.point_cols[2]
+
+    def rows(self, sel: np.ndarray) -> np.ndarray:
+        """(P, 3) C-ordered: the point rows of the sectors ``sel`` (bool mask) selects, for the matrix products
+        (the layout the products always had, so that a BLAS gets the same operands)."""
+        picked: np.ndarray = self.point_cols.take(sel.nonzero()[0], axis=1).T.copy()
+        return picked
 
 
 #: Observation key of the cycle time (s), optional; without it the shield counts control periods.

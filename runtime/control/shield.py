@@ -253,6 +253,14 @@ class SafetyShield:
         self._drives = self.actions[:, 0] != 0.0
         self.reach = p.robot_radius_m + p.margin_m + float(np.abs(self.actions[:, 0]).max()) * p.horizon_s + 0.05
         self.track_range = self.reach + p.max_speed_mps * p.horizon_s
+        # the same constants as 0-d float64 arrays, for the per-cycle comparisons with float64 arrays: numpy takes
+        # an array operand ~0.15 us faster than a Python float (no scalar conversion), the result is the same
+        self._reach_0d = np.array(self.reach)
+        self._track_range_0d = np.array(self.track_range)
+        self._max_width_0d = np.array(p.max_width_m)
+        self._jump_m_0d = np.array(p.segment_jump_m)
+        self._jump_rel_0d = np.array(0.05)
+        self._min_sectors_0d = np.array(p.min_segment_sectors)
         self._v_table_max = float(np.abs(self.actions[:, 0]).max())
         self._moving_margin = p.moving_margin_scale * p.margin_m  # the margin kept to tracked people
         if p.moving_rule != "hold" and self.dt + self._v_table_max / p.accel_max_mps2 > p.horizon_s + 1e-9:
@@ -319,12 +327,12 @@ class SafetyShield:
         brk = g.breaks  # (n + 1,): brk[0] and brk[n] stay True, so its nonzeros are the starts and then n
         if rf is g.rf:  # the cycle's buffer: its views are made
             jump = np.subtract(g.rf_next, g.rf_prev, out=g.jump)
-            tol = np.multiply(g.rf_next, 0.05, out=g.tol)
+            tol = np.multiply(g.rf_next, self._jump_rel_0d, out=g.tol)
         else:
             jump = rf[1:] - rf[:-1]
             tol = rf[1:] * 0.05
         np.abs(jump, out=jump)
-        tol += p.segment_jump_m
+        tol += self._jump_m_0d
         np.greater(jump, tol, out=g.inner_breaks)
         bounds = brk.nonzero()[0]
         starts = bounds[:-1]
@@ -335,7 +343,7 @@ class SafetyShield:
         # a single sector is no person: a wall seen at a grazing angle breaks into one-sector segments (the
         # range jump between neighbouring sectors exceeds the tolerance), and their centroids slide along the
         # wall as the robot moves, which looked like motion (docs/shield.md, "Walls taken for people")
-        keep = (width < p.max_width_m) & (np.abs(cz) < self.track_range) & (counts >= p.min_segment_sectors)
+        keep = (width < self._max_width_0d) & (np.abs(cz) < self._track_range_0d) & (counts >= self._min_sectors_0d)
         if p.foreground_only:
             # a person stands in front of what is behind them: both neighbouring sectors lie farther. A wall
             # seen at a grazing angle is cut into a chain of pieces whose ranges climb steadily (one neighbour
@@ -427,7 +435,7 @@ class SafetyShield:
         # +inf (no return) -> far but finite (no inf * 0 = nan below); float64 whatever the scan's dtype; into the
         # layout's buffer, whose views (neighbour differences, the point rows) are made once
         rf = np.minimum(r, _NO_RETURN, out=g.rf, dtype=np.float64)
-        near = rf < self.reach
+        near = rf < self._reach_0d
         # the nearest sector decides, without a pass over the sectors each, whether anything is near, whether a
         # point is inside its reach (below), whether escape can apply, and the cull; nan (a nan range) is never
         # taken for "nothing there": every test below on it falls through to the general path

@@ -245,7 +245,7 @@ class SafetyShield:
         self._violations = np.ones((n_t + 1, n_a), bool)  # steps_clear's buffer: rows 0..T-1 written per call
         self._t_static = float(self.t[self._k_static - 1]) if self._k_static else 0.0
         self._reach_static = p.margin_m + p.robot_radius_m  # a static point's violation distance (centre)
-        self._reach_static2 = self._reach_static * self._reach_static
+        self._reach_static2 = np.array(self._reach_static * self._reach_static)  # 0-d: see _reach_0d
         # passive rollouts (moving_rule): the first step as in the hold rollout, then speed and yaw rate fall to
         # zero at the acceleration limits: |vw_k| = max(|vw_0| - limit (t_k - t_0), 0)
         self._brake_drop = np.stack([p.accel_max_mps2 * (self._tcol - self.dt),
@@ -261,6 +261,11 @@ class SafetyShield:
         self._jump_m_0d = np.array(p.segment_jump_m)
         self._jump_rel_0d = np.array(0.05)
         self._min_sectors_0d = np.array(p.min_segment_sectors)
+        self._no_return_0d = np.array(_NO_RETURN)
+        self._radius_0d = np.array(p.robot_radius_m)
+        self._radius_cm_0d = np.array(p.robot_radius_m + 0.01)
+        self._horizon_0d = np.array(p.horizon_s)
+        self._moving_margin_0d = np.array(p.moving_margin_scale * p.margin_m)
         self._v_table_max = float(np.abs(self.actions[:, 0]).max())
         self._moving_margin = p.moving_margin_scale * p.margin_m  # the margin kept to tracked people
         if p.moving_rule != "hold" and self.dt + self._v_table_max / p.accel_max_mps2 > p.horizon_s + 1e-9:
@@ -434,7 +439,7 @@ class SafetyShield:
             r = views[0]
         # +inf (no return) -> far but finite (no inf * 0 = nan below); float64 whatever the scan's dtype; into the
         # layout's buffer, whose views (neighbour differences, the point rows) are made once
-        rf = np.minimum(r, _NO_RETURN, out=g.rf, dtype=np.float64)
+        rf = np.minimum(r, self._no_return_0d, out=g.rf, dtype=np.float64)
         near = rf < self._reach_0d
         # the nearest sector decides, without a pass over the sectors each, whether anything is near, whether a
         # point is inside its reach (below), whether escape can apply, and the cull; nan (a nan range) is never
@@ -502,7 +507,7 @@ class SafetyShield:
             # cannot come within margin_m (the largest threshold) unless this holds: the others are left out
             # (an exact cull, like the static one)
             travel = max(abs(v0), self._v_table_max) * p.horizon_s
-            keep = gap - np.abs(mvel) * p.horizon_s < (travel + p.robot_radius_m + p.margin_m) * (1 + 1e-9) + 1e-9
+            keep = gap - np.abs(mvel) * self._horizon_0d < (travel + p.robot_radius_m + p.margin_m) * (1 + 1e-9) + 1e-9
             n_keep = int(np.count_nonzero(keep))
             if n_keep:
                 self._ensure_rollouts()
@@ -514,9 +519,9 @@ class SafetyShield:
                 mpos += mz[:, None]  # (K, T)
                 dm = np.abs(self._trajectory() - mpos[:, :, None])
                 # each disc's own threshold: the margin, or its present clearance - 1 cm when already closer
-                thr_k = gap - (p.robot_radius_m + 0.01)
-                np.minimum(thr_k, self._moving_margin, out=thr_k)
-                reach_k = mrad + p.robot_radius_m + thr_k
+                thr_k = gap - self._radius_cm_0d
+                np.minimum(thr_k, self._moving_margin_0d, out=thr_k)
+                reach_k = mrad + self._radius_0d + thr_k
                 # people keep coming after the robot stops: they are checked over the longer ttc_moving_min_s.
                 # |X - c| - reach < 0 as |X - c| < reach (the same test, one call less); a distance is nan only
                 # where the rollout point is, for every disc alike, so "some disc" equals "the nearest disc"

@@ -30,6 +30,9 @@ VARIANTS: list[dict[str, Any]] = [
     {}, {"fallback": "max_clearance"}, {"fallback": "brake_turn"}, {"moving_rule": "passive"},
     {"moving_rule": "hold_then_passive"}, {"moving_margin_scale": 0.5}, {"foreground_only": True},
     {"moving_points_static": False}, {"escape": False}, {"track_moving": False}, {"hold_turn": False},
+    # the edges of the step counts (the static check over the whole horizon, no moving check; no static check)
+    # and other sector layouts (240 sectors: 720 beams pooled by 3, 360 and 540 beams not pooled)
+    {"ttc_min_s": 1.0, "ttc_moving_min_s": 0.0, "bins": 240}, {"ttc_min_s": 0.0, "steps": 8},
 ]
 CLEARANCE_VARIANT = 1  # VARIANTS[1]: fallback max_clearance
 

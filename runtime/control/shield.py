@@ -872,6 +872,30 @@ class VecShield:
                 (float(pose[i, 0]), float(pose[i, 1]), float(pose[i, 2])), t)
         return ok
 
+    def select_one(self, obs: Mapping[str, Any], q: np.ndarray) -> ShieldDecision:
+        """The cycle of a batch of one robot (the runtime's) and its choice for the policy's Q-values ``q``
+        (A,): the same as :meth:`admissible`, :meth:`candidates` (with ``q``) and :meth:`choose`, through
+        :meth:`SafetyShield.select`, without the (N, A) arrays (~15 numpy calls a cycle for one robot)."""
+        pose = np.asarray(obs["pose"], dtype=np.float64).reshape(-1, 3)
+        vel = np.asarray(obs["velocity"], dtype=np.float64).reshape(-1, 2)
+        if len(pose) != 1:
+            raise ValueError(f"VecShield.select_one: a batch of {len(pose)} robots")
+        if len(self.shields) != 1:
+            self.reset(1)
+        t = float(obs[OBS_TIME]) if OBS_TIME in obs else self._calls * self.period_s
+        self._calls += 1
+        jump = np.hypot(*(pose[:, :2] - self._last_xy).T) > self.reset_jump_m
+        self._last_xy = pose[:, :2].copy()
+        sh = self.shields[0]
+        if jump[0]:
+            sh.reset()
+        x, y, yaw = pose[0].tolist()
+        v0, w0 = vel[0].tolist()
+        d = sh.select(q, np.asarray(obs["ranges"])[0], float(obs["angle_min"]), float(obs["angle_increment"]),
+                      v0, w0, (x, y, yaw), t)
+        self.n_moving[0] = d.n_moving
+        return d
+
     def candidates(self, ok: np.ndarray, q: np.ndarray | None = None) -> np.ndarray:
         """(N, A) what the shield chooses among (the best Q of them) after :meth:`admissible` gave ``ok``: the
         admissible actions, or for a robot with none its fallback's candidates
@@ -965,6 +989,12 @@ class ShieldedPolicy:
         self.last_q = q[0] if len(q) == 1 else None
         if len(q) != len(self.vec.shields):
             self.vec.reset(len(q))
+        if len(q) == 1 and np.size(obs["pose"]) == 3:  # one robot (the runtime): no batch arrays
+            d = self.vec.select_one(obs, q[0])
+            self.overrides += int(d.action != int(q[0].argmax()))
+            self.fallbacks += int(d.fallback)
+            self.decisions += 1
+            return Action(np.array([d.v]), np.array([d.omega]), np.array([d.action], dtype=np.int64))
         ok = self.vec.admissible(obs)
         fallback = ~ok.any(axis=1)
         idx = self.vec.choose(q, self.vec.candidates(ok, q))

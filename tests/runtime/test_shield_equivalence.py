@@ -19,7 +19,7 @@ import math
 import sys
 from dataclasses import astuple
 from pathlib import Path
-from types import ModuleType
+from types import ModuleType, SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -157,6 +157,50 @@ def test_the_shield_decides_as_recorded() -> None:
     assert ((cand != ok) & ok.any(axis=-1, keepdims=True)).any(axis=-1)[0].sum() >= 3  # escape narrowed
     assert (dec[0, :, -1] > 0).sum() >= 20  # cycles with tracked movers
     assert (ok[3] != ok[0]).any()  # the passive rule decides differently somewhere
+
+
+class _FixedQ:
+    """A Q-policy stand-in: the action table, the control period, and the Q-values it is given."""
+
+    def __init__(self) -> None:
+        self.meta = SimpleNamespace(actions=ACTIONS, control_period_s=0.1, image=None)
+        self.q = np.zeros((1, len(ACTIONS)))
+
+    def q_values(self, scan: Any, state: Any, image: Any = None) -> np.ndarray:
+        return self.q
+
+
+def test_one_robot_policy_decides_as_the_batch_path() -> None:
+    """ShieldedPolicy.act for one robot (the runtime) goes through VecShield.select_one; it must choose what
+    VecShield.admissible + candidates + choose choose, and count the same overrides and fallbacks."""
+    from hdlrm.runtime.control.shield import ShieldedPolicy, ShieldParams, VecShield
+
+    q_rng = np.random.default_rng(11)
+    for kw in ({}, {"fallback": "brake_turn", "moving_rule": "hold_then_passive"}, {"hold_turn": False}):
+        params = ShieldParams(**kw)
+        inner = _FixedQ()
+        policy, batch = ShieldedPolicy(inner, params), VecShield(ACTIONS, params, 1, period_s=0.1)  # type: ignore[arg-type]
+        fallbacks = overrides = 0
+        for k, (r, pose, t, v0, w0, reset) in enumerate(scenes()):
+            if reset:
+                policy.reset_tracks()
+                batch.reset_tracks()
+            inner.q = q_rng.normal(size=(1, len(ACTIONS)))
+            obs = {"ranges": r[None], "angle_min": -math.pi, "angle_increment": 2 * math.pi / r.size,
+                   "pose": np.array([pose]), "velocity": np.array([[v0, w0]]), "scan": None, "state": None}
+            if k % 7:  # and now and then without the cycle time (the calls count control periods)
+                obs["t"] = t
+            a = policy.act(obs)
+            ok = batch.admissible(obs)
+            idx = VecShield.choose(inner.q, batch.candidates(ok, inner.q))
+            assert a.index is not None and a.index.tolist() == idx.tolist() and a.index.dtype == np.int64
+            chosen = ACTIONS[int(idx[0])] if idx[0] >= 0 else (0.0, 0.0)
+            assert (a.v.tolist(), a.omega.tolist()) == ([chosen[0]], [chosen[1]])
+            assert policy.vec.n_moving.tolist() == batch.n_moving.tolist()
+            fallbacks += int(not ok.any())
+            overrides += int(idx[0] != inner.q.argmax())
+        assert policy.stats() == {"decisions": k + 1, "overrides": overrides, "fallbacks": fallbacks}
+        assert fallbacks > 0 and overrides > 0
 
 
 if __name__ == "__main__":

@@ -937,6 +937,8 @@ class ShieldedPolicy:
     ``velocity`` (and ``t`` if given) for the shield. :meth:`reset_tracks` starts robots (all, or the envs
     whose episode changed) with no obstacle tracks; so does a pose jump of more than ``reset_jump_m``
     between two calls (an odometry reset), and tracks older than :data:`TRACK_MAX_AGE_S` are dropped.
+    A batch of one robot (the runtime) takes :meth:`VecShield.select_one`: the same choice without the batch
+    arrays.
     """
 
     def __init__(self, policy: QPolicy, params: ShieldParams | None = None, reset_jump_m: float = 0.5):

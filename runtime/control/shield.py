@@ -58,13 +58,13 @@ reduction) settles whether anything is near, whether a point is inside its own r
 can apply; the rollouts are reused while the measured (v, omega) repeats (a robot at rest, the simulators
 holding an action at its target speed; odometry on a robot rarely repeats). None of this changes a decision:
 tests/runtime/test_shield_equivalence.py holds every output to a record written before it. Cost per cycle
-(SafetyShield.select, 720 beams, one core of the 2-core development machine at load ~2-3, the minimum of 5
-runs of each cycle): median 48-103 us over the eight worlds with a new measured velocity each cycle
-(structured 48, maze 51, semi 65, dynamic 68, hall 71, corridor 80, circle crossing 10/20 people 81/103), p99
-109-128 us; the slowest cycles are those that rank the fallback, track people and predict their discs at
-once. A single timed run adds the machine's noise (p99 ~120-340 us at that load). bench/bench_shield.py
+(SafetyShield.select, 720 beams, one core of the 2-core development machine at load ~2-4, the minimum of 5
+runs of each cycle): median 45-102 us over the eight worlds with a new measured velocity each cycle
+(structured 45, maze 47, semi 63, dynamic 66, hall 68, corridor 76, circle crossing 10/20 people 77/102), p99
+~105-140 us; the slowest cycles are those that rank the fallback, track people and predict their discs at
+once. A single timed run adds the machine's noise (p99 ~130-350 us at that load). bench/bench_shield.py
 ``--velocity-noise 0.01`` measures that case; without it the bench's constant velocity reuses the rollouts
-(~10 us less).
+(~10 us less). ShieldedPolicy.act adds ~12 us for the runtime's one robot (VecShield.select_one).
 """
 
 from __future__ import annotations

@@ -69,7 +69,8 @@ def cast(pose: tuple[float, float, float], people: np.ndarray, beams: int) -> np
 
 
 def scenes() -> list[tuple[np.ndarray, tuple[float, float, float], float, float, float, int]]:
-    """(ranges, pose, t, v0, w0, reset) per cycle: six runs of the robot through the room."""
+    """(ranges, pose, t, v0, w0, reset) per cycle: six runs of the robot through the room (random draws are
+    uniform doubles only, the stream numpy keeps from version to version)."""
     rng = np.random.default_rng(20261217)
     out = []
     # (start pose, per-step forward m, per-step turn rad, measured-velocity mode, beams)
@@ -87,7 +88,7 @@ def scenes() -> list[tuple[np.ndarray, tuple[float, float, float], float, float,
             if mode == "steady":
                 v0, w0 = 0.6, 0.0  # repeats: the rollouts are reused
             elif mode == "noisy":
-                v0, w0 = 0.8 + float(rng.normal(0, 0.02)), 0.6 + float(rng.normal(0, 0.05))
+                v0, w0 = 0.78 + 0.04 * float(rng.random()), 0.55 + 0.1 * float(rng.random())
             elif mode == "rest":
                 v0, w0 = 0.0, (0.0 if k % 3 else -0.0)
             elif mode == "slow":
@@ -96,7 +97,7 @@ def scenes() -> list[tuple[np.ndarray, tuple[float, float, float], float, float,
                 v0, w0 = (0.9, 0.4) if k % 2 else (0.2, -0.4)  # two velocities in turn
             r = cast((x, y, yaw), people, beams)
             if k % 11 == 5:  # invalid beams the runtime loop turned into points at range_min
-                r[rng.integers(0, beams, 3)] = 0.12
+                r[(rng.random(3) * beams).astype(int)] = 0.12
             if k == 30:
                 r = r.astype(np.float64)  # a float64 scan
             out.append((r, (x, y, yaw), t, v0, w0, int(k == 0)))
@@ -121,7 +122,7 @@ def record(shield: ModuleType) -> dict[str, np.ndarray]:
             if reset:
                 selecting.reset()
                 checking.reset()
-            q = q_rng.normal(size=n_a)
+            q = q_rng.random(n_a)
             inc = 2 * math.pi / r.size
             d = selecting.select(q, r, -math.pi, inc, v0, w0, pose, t)
             ok, n_moving = checking.admissible(r, -math.pi, inc, v0, w0, pose, t)
@@ -185,7 +186,7 @@ def test_one_robot_policy_decides_as_the_batch_path() -> None:
             if reset:
                 policy.reset_tracks()
                 batch.reset_tracks()
-            inner.q = q_rng.normal(size=(1, len(ACTIONS)))
+            inner.q = q_rng.random((1, len(ACTIONS)))
             obs = {"ranges": r[None], "angle_min": -math.pi, "angle_increment": 2 * math.pi / r.size,
                    "pose": np.array([pose]), "velocity": np.array([[v0, w0]]), "scan": None, "state": None}
             if k % 7:  # and now and then without the cycle time (the calls count control periods)

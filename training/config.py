@@ -108,6 +108,11 @@ class HDLRMConfig:
     #: forbids instead of coming to lean on it (docs/shield.md, "Fine-tuning behind the shield"). 0 = off; the
     #: simulator's collision penalty (reward_collision_penalty, 10) is the natural scale.
     shield_override_penalty: float = 0.0
+    #: How the punished transition ends: "terminal" (reward -penalty, no bootstrap: the blocked action is as
+    #: bad as a short episode that ends there) or "relative" (the taken action's one-step reward - penalty,
+    #: bootstrapping from the same s': the blocked action is worth penalty less than what the shield did
+    #: instead, so states near obstacles keep their value and only the choice among actions is taught).
+    shield_override_mode: str = "terminal"
 
     #: Warm start: "" (default: a fresh network) or the path (relative to the working directory) of an
     #: hdlrm-train checkpoint (``checkpoints/best.pt`` of an earlier run) whose online network weights start
@@ -217,6 +222,8 @@ class HDLRMConfig:
              f"init_weights: checkpoint {self.init_weights} not found")
         need(math.isfinite(self.shield_override_penalty) and self.shield_override_penalty >= 0,
              f"shield_override_penalty must be finite and >= 0 (got {self.shield_override_penalty})")
+        need(self.shield_override_mode in ("terminal", "relative"),
+             f"shield_override_mode must be 'terminal' or 'relative' (got '{self.shield_override_mode}')")
         need(self.image in ("", "depth", "rgbd"), f"image must be '', 'depth' or 'rgbd' (got '{self.image}')")
         need(0 < self.gamma < 1, "gamma must be in (0, 1)")
         need(self.lr > 0 and self.batch_size >= 1, "lr > 0 and batch_size >= 1")

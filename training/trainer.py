@@ -302,14 +302,20 @@ class Trainer:
                         s_next = {**s_next, MASK_KEY: target_mask}
                 self.replay.add(*nstep.push(obs, actions, reward, s_next, term, trunc))
                 if shield is not None and cfg.shield_override_penalty > 0:
-                    # shielding with punishment: the greedy action the shield did not admit, as a transition
-                    # that ends with -penalty (discount 0, so its s' is never read)
+                    # shielding with punishment: the greedy action the shield did not admit, as a one-step
+                    # transition that ends with -penalty ("terminal": discount 0, its s' never read) or that
+                    # gets the taken action's reward - penalty and the same s' ("relative")
                     rows = np.flatnonzero(shield.blocked >= 0)
                     if len(rows):
                         o = {k: v[rows] for k, v in obs.items()}
-                        self.replay.add(o, shield.blocked[rows], np.full(len(rows), -cfg.shield_override_penalty,
-                                                                         np.float32), o,
-                                        np.zeros(len(rows), np.float32))
+                        pen = np.float32(cfg.shield_override_penalty)
+                        if cfg.shield_override_mode == "terminal":
+                            self.replay.add(o, shield.blocked[rows], np.full(len(rows), -pen, np.float32), o,
+                                            np.zeros(len(rows), np.float32))
+                        else:
+                            self.replay.add(o, shield.blocked[rows], np.asarray(reward, np.float32)[rows] - pen,
+                                            {k: v[rows] for k, v in s_next.items()},
+                                            np.where(term[rows], 0.0, cfg.gamma).astype(np.float32))
                 ep_ret += reward
                 ep_len += 1
                 if done.any():

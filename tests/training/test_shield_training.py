@@ -224,3 +224,26 @@ def test_shield_override_penalty_adds_terminal_punished_transitions(tmp_path) ->
     assert not (off.rewards[: len(off)] == -pen).any()
     with pytest.raises(ConfigError, match="shield_override_penalty"):
         HDLRMConfig(shield_override_penalty=-1.0).validate()
+
+
+def test_relative_punishment_bootstraps_from_the_taken_transitions_next_state(tmp_path) -> None:
+    """"relative": every punished transition is a one-step copy of a taken one with the blocked action, the
+    reward lowered by exactly the penalty, the same s' and a bootstrap discount (gamma unless terminated)."""
+    pen = 7.25
+    cfg = small_cfg(shield_training="act", shield_override_penalty=pen, shield_override_mode="relative",
+                    eps_start=0.0, eps_end=0.0, n_step=1)
+    tr = Trainer(cfg, tmp_path / "r", tensorboard=False, progress=False)
+    tr.train()
+    rb, n = tr.replay, len(tr.replay)
+    scan, nxt = rb.obs["scan"][:n], rb.next_obs["scan"][:n]
+    punished = 0
+    for j in range(1, n):  # a punished row follows the taken rows of its vector step, same obs and s'
+        same = np.flatnonzero((scan[:j] == scan[j]).all(axis=(1, 2)) & (nxt[:j] == nxt[j]).all(axis=(1, 2)))
+        if len(same) and rb.actions[same[-1]] != rb.actions[j]:
+            i = same[-1]
+            assert rb.rewards[j] == pytest.approx(rb.rewards[i] - pen, abs=1e-4)
+            assert rb.discounts[j] == rb.discounts[i] and rb.discounts[j] in (0.0, np.float32(cfg.gamma))
+            punished += 1
+    assert punished > 0
+    with pytest.raises(ConfigError, match="shield_override_mode"):
+        HDLRMConfig(shield_override_mode="soft").validate()

@@ -196,8 +196,10 @@ def test_default_publications_miss_a_humble_subscriber_publish_humble_hash_reach
             pub = humble_style.publisher("cmd_vel", m.TwistStamped)
             humble_style.subscribe_latest("estop", m.Bool)
             assert pub.key == humble_key
-            assert wait_until(lambda: (pub.put(msg, timestamp_ns=42), bool(got))[1])
-            payload, att = got[-1]
+            # markers of the first phase may still arrive after the clear (the machine under load): skip them
+            ours = lambda: [(p, a) for p, a in got if p != b"marker"]  # noqa: E731
+            assert wait_until(lambda: (pub.put(msg, timestamp_ns=42), bool(ours()))[1])
+            payload, att = ours()[-1]
             assert payload == msg.encode() and att is not None
             decoded = Attachment.decode(att)
             assert len(att) == 33 and decoded.source_timestamp_ns == 42 and decoded.sequence_number >= 1

@@ -103,10 +103,10 @@ class HDLRMConfig:
     shield_training_fraction: float = 1.0
     #: With shield_training on, >= 0: "shielding with punishment" (Alshiekh et al. 2018). When the shield
     #: keeps a shielded env's greedy action from being taken (the unshielded argmax is not admissible), the
-    #: replay also gets that action as a transition that ends its episode with reward -shield_override_penalty
-    #: (no bootstrap), besides the transition of the action taken. The network then learns what the shield
-    #: forbids instead of coming to lean on it (docs/shield.md, "Fine-tuning behind the shield"). 0 = off; the
-    #: simulator's collision penalty (reward_collision_penalty, 10) is the natural scale.
+    #: replay also gets that action as a one-step transition punished by shield_override_penalty
+    #: (shield_override_mode), besides the transition of the action taken. The network then learns what the
+    #: shield forbids instead of coming to lean on it (docs/shield.md, "Fine-tuning the shipped policy behind
+    #: the shield"). 0 = off; the simulator's collision penalty (reward_collision_penalty, 10) is the scale.
     shield_override_penalty: float = 0.0
     #: How the punished transition ends: "terminal" (reward -penalty, no bootstrap: the blocked action is as
     #: bad as a short episode that ends there) or "relative" (the taken action's one-step reward - penalty,

@@ -78,6 +78,22 @@ class TrainingShield:
         self.overrides += int(np.count_nonzero(~explore & (greedy != best)))
         return actions
 
+    def punished(self, obs: dict[str, np.ndarray], reward: np.ndarray, next_obs: dict[str, np.ndarray],
+                 terminated: np.ndarray, penalty: float, mode: str, gamma: float) -> tuple[Any, ...] | None:
+        """Shielding with punishment (HDLRMConfig.shield_override_penalty): the replay transitions of the last
+        act()'s blocked greedy actions, as (obs, actions, rewards, next_obs, discounts), or None when none was
+        blocked. ``"terminal"``: reward -penalty, discount 0 (its s' is never read); ``"relative"``: the taken
+        action's one-step reward - penalty, bootstrapping from the same s'."""
+        rows = np.flatnonzero(self.blocked >= 0)
+        if not len(rows):
+            return None
+        o = {k: v[rows] for k, v in obs.items()}
+        if mode == "terminal":
+            return o, self.blocked[rows], np.full(len(rows), -penalty, np.float32), o, np.zeros(len(rows), np.float32)
+        return (o, self.blocked[rows], np.asarray(reward, np.float32)[rows] - np.float32(penalty),
+                {k: v[rows] for k, v in next_obs.items()},
+                np.where(np.asarray(terminated)[rows], 0.0, gamma).astype(np.float32))
+
     def rates(self) -> dict[str, float]:
         """Fractions of decisions since the last call: overridden (a greedy decision the shield changed) and
         fallbacks (nothing admissible); resets the counts."""

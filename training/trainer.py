@@ -302,20 +302,11 @@ class Trainer:
                         s_next = {**s_next, MASK_KEY: target_mask}
                 self.replay.add(*nstep.push(obs, actions, reward, s_next, term, trunc))
                 if shield is not None and cfg.shield_override_penalty > 0:
-                    # shielding with punishment: the greedy action the shield did not admit, as a one-step
-                    # transition that ends with -penalty ("terminal": discount 0, its s' never read) or that
-                    # gets the taken action's reward - penalty and the same s' ("relative")
-                    rows = np.flatnonzero(shield.blocked >= 0)
-                    if len(rows):
-                        o = {k: v[rows] for k, v in obs.items()}
-                        pen = np.float32(cfg.shield_override_penalty)
-                        if cfg.shield_override_mode == "terminal":
-                            self.replay.add(o, shield.blocked[rows], np.full(len(rows), -pen, np.float32), o,
-                                            np.zeros(len(rows), np.float32))
-                        else:
-                            self.replay.add(o, shield.blocked[rows], np.asarray(reward, np.float32)[rows] - pen,
-                                            {k: v[rows] for k, v in s_next.items()},
-                                            np.where(term[rows], 0.0, cfg.gamma).astype(np.float32))
+                    # shielding with punishment: the greedy actions the shield did not admit, punished
+                    extra = shield.punished(obs, reward, s_next, term, cfg.shield_override_penalty,
+                                            cfg.shield_override_mode, cfg.gamma)
+                    if extra is not None:
+                        self.replay.add(*extra)
                 ep_ret += reward
                 ep_len += 1
                 if done.any():

@@ -246,13 +246,13 @@ class ZenohRuntime:
             self.sd.ready(f"driving with {self.policy.meta.model_name}")
             z, c = self.cfg.zenoh, self.cfg.can
             # accept_humble_type_hash relaxes an inbound wire check: say so where operators look first
-            humble = ""
-            if z.accept_humble_type_hash:
-                humble = (", accept_humble_type_hash on (inbound TypeHashNotSupported keys pass)"
-                          if z.key_style == "rmw_zenoh" else ", accept_humble_type_hash on (no effect: bridge keys)")
-            if z.publish_humble_type_hash:
-                humble += (", publish_humble_type_hash on (our keys carry TypeHashNotSupported: Humble graph)"
-                           if z.key_style == "rmw_zenoh" else ", publish_humble_type_hash on (no effect: bridge keys)")
+            humble = "".join(
+                f", {key} on ({what if z.key_style == 'rmw_zenoh' else 'no effect: bridge keys'})"
+                for key, on, what in (
+                    ("accept_humble_type_hash", z.accept_humble_type_hash, "inbound TypeHashNotSupported keys pass"),
+                    ("publish_humble_type_hash", z.publish_humble_type_hash,
+                     "our keys carry TypeHashNotSupported: Humble graph"),
+                ) if on)
             log.info("runtime ready: model %s; zenoh %s keys, namespace '%s', listen %s, connect %s%s%s; "
                      "CAN %s %s; driver %s",
                      self.policy.describe(), z.key_style, z.namespace, z.listen or "-", z.connect or "-",

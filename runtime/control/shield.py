@@ -856,11 +856,8 @@ class VecShield:
         n = len(pose)
         if n != len(self.shields):
             self.reset(n)
-        t = float(obs[OBS_TIME]) if OBS_TIME in obs else self._calls * self.period_s
-        self._calls += 1
+        t, jump = self._advance(obs, pose)
         a_min, inc = float(obs["angle_min"]), float(obs["angle_increment"])
-        jump = np.hypot(*(pose[:, :2] - self._last_xy).T) > self.reset_jump_m
-        self._last_xy = pose[:, :2].copy()
         ok = np.ones((n, len(self.actions)), dtype=bool)
         if rows is not None:
             self.n_moving[~np.asarray(rows, dtype=bool)] = 0
@@ -872,6 +869,15 @@ class VecShield:
                 (float(pose[i, 0]), float(pose[i, 1]), float(pose[i, 2])), t)
         return ok
 
+    def _advance(self, obs: Mapping[str, Any], pose: np.ndarray) -> tuple[float, np.ndarray]:
+        """One call's bookkeeping: the cycle time (``t`` if given, else control periods counted) and the (N,)
+        robots whose pose jumped by more than ``reset_jump_m`` since the last call."""
+        t = float(obs[OBS_TIME]) if OBS_TIME in obs else self._calls * self.period_s
+        self._calls += 1
+        jump: np.ndarray = np.hypot(*(pose[:, :2] - self._last_xy).T) > self.reset_jump_m
+        self._last_xy = pose[:, :2].copy()
+        return t, jump
+
     def select_one(self, obs: Mapping[str, Any], q: np.ndarray) -> ShieldDecision:
         """The cycle of a batch of one robot (the runtime's) and its choice for the policy's Q-values ``q``
         (A,): the same as :meth:`admissible`, :meth:`candidates` (with ``q``) and :meth:`choose`, through
@@ -882,10 +888,7 @@ class VecShield:
             raise ValueError(f"VecShield.select_one: a batch of {len(pose)} robots")
         if len(self.shields) != 1:
             self.reset(1)
-        t = float(obs[OBS_TIME]) if OBS_TIME in obs else self._calls * self.period_s
-        self._calls += 1
-        jump = np.hypot(*(pose[:, :2] - self._last_xy).T) > self.reset_jump_m
-        self._last_xy = pose[:, :2].copy()
+        t, jump = self._advance(obs, pose)
         sh = self.shields[0]
         if jump[0]:
             sh.reset()
@@ -993,7 +996,7 @@ class ShieldedPolicy:
             self.vec.reset(len(q))
         if len(q) == 1 and np.size(obs["pose"]) == 3:  # one robot (the runtime): no batch arrays
             d = self.vec.select_one(obs, q[0])
-            self.overrides += int(d.action != int(q[0].argmax()))
+            self.overrides += int(d.overridden)
             self.fallbacks += int(d.fallback)
             self.decisions += 1
             return Action(np.array([d.v]), np.array([d.omega]), np.array([d.action], dtype=np.int64))

@@ -1,6 +1,7 @@
 """Time one safety-shield cycle (hdlrm.runtime.control.shield) on scans from the fast simulator's worlds.
 
     python bench/bench_shield.py [--cycles 2000] [--env-type dynamic] [--velocity-noise 0.01]
+                                 [--repeats K] [--baseline OLD_SHIELD.py]
 
 Scans are cast with the simulator's exact LiDAR (720 beams) at the scenario start and along a straight
 drive, so the moving-obstacle tracker sees real frame-to-frame pedestrian motion. Reports the median, p99
@@ -10,12 +11,30 @@ The measured velocity is (0.4 m/s, 0) in every cycle unless ``--velocity-noise``
 (uniform, +- that many m/s and rad/s) each cycle: the shield reuses its rollouts while the measured velocity
 repeats (a robot at rest; the simulators holding an action at its target speed), which odometry on a robot
 rarely does, so the noisy setting is the runtime's case.
+
+``--repeats K`` (K > 1) separates a cycle's own cost from the machine's scheduling noise: every cycle is run K
+times from the same shield state (the shield's attributes are saved before the cycle and put back before each
+repeat, so the tracker state evolves exactly as with one call, and the reused-rollout tag is put back too, so
+no repeat reuses the rollouts of the one before unless one call would), and the bench reports the percentiles
+of the per-cycle minimum of the wall time (perf_counter_ns) and of the thread's CPU time (thread_time_ns,
+which leaves out the time the thread waited for a core), then a breakdown by what the cycle did: fallback
+taken or not, moving discs, candidate segments of the tracker, escape active (the robot inside the margin of
+a static point in a cycle with admissible actions). The first line stays the single-call measurement (the
+first repeat of each cycle). Every repeat's decision is checked against one call per cycle on a second
+shield.
+
+``--baseline FILE`` loads another version of runtime/control/shield.py (e.g. ``git show
+070701a:runtime/control/shield.py > /tmp/shield_before.py``) and times it interleaved with the current one,
+cycle by cycle and repeat by repeat, on the same scans (the load hits both alike); decisions must be equal.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import sys
 import time
+from typing import Any
 
 import numpy as np
 
@@ -43,37 +62,163 @@ def scans(env_type: str, n: int) -> list[tuple[np.ndarray, tuple[float, float, f
     return out[:n]
 
 
+def load_shield_class(path: str) -> Any:
+    """SafetyShield of another version of runtime/control/shield.py (its imports resolve in this tree)."""
+    spec = importlib.util.spec_from_file_location("shield_baseline", path)
+    if spec is None or spec.loader is None:
+        raise SystemExit(f"bench_shield: cannot load {path}")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["shield_baseline"] = mod
+    spec.loader.exec_module(mod)
+    return mod.SafetyShield, mod.ShieldParams
+
+
+def decision_key(d: Any) -> tuple[int, bool, bool, int, int]:
+    return (d.action, d.overridden, d.fallback, d.n_admissible, d.n_moving)
+
+
+class Timed:
+    """One shield version under the bench: per cycle and repeat the wall and CPU time, and what the cycle did."""
+
+    def __init__(self, cls: Any, params_cls: Any, n: int, repeats: int):
+        self.sh = cls(ACTIONS, params_cls())
+        self.wall = np.empty((n, repeats))
+        self.cpu = np.empty((n, repeats))
+        self.decisions: list[tuple[int, bool, bool, int, int]] = []
+        self.fallback = np.zeros(n, bool)
+        self.n_moving = np.zeros(n, np.int64)
+        self.n_segments = np.zeros(n, np.int64)
+        self.escape = np.zeros(n, bool)
+        self._saved: dict[str, Any] = {}
+
+    def save(self) -> None:
+        self._saved = dict(self.sh.__dict__)
+
+    def run(self, i: int, rep: int, q: np.ndarray, r: np.ndarray, inc: float, v0: float, w0: float,
+            pose: tuple[float, float, float], t: float) -> None:
+        sh = self.sh
+        if rep:  # the state before the cycle (the buffers' contents are tagged by _rollout_vw / _traj_vw)
+            sh.__dict__.update(self._saved)
+        c0 = time.thread_time_ns()
+        t0 = time.perf_counter_ns()
+        d = sh.select(q, r, -np.pi, inc, v0, w0, pose, t)
+        t1 = time.perf_counter_ns()
+        c1 = time.thread_time_ns()
+        self.wall[i, rep] = (t1 - t0) * 1e-3
+        self.cpu[i, rep] = (c1 - c0) * 1e-3
+        key = decision_key(d)
+        if rep == 0:
+            self.decisions.append(key)
+            p = sh.p
+            self.fallback[i] = d.fallback
+            self.n_moving[i] = d.n_moving
+            self.n_segments[i] = len(sh._prev_c)
+            self.escape[i] = (not d.fallback and p.escape and sh._last_near is not None
+                              and sh._rf_min - p.robot_radius_m < p.margin_m)
+        elif key != self.decisions[i]:
+            raise SystemExit(f"bench_shield: cycle {i} repeat {rep} decided {key}, the first {self.decisions[i]}")
+
+
+def pct(x: np.ndarray) -> str:
+    return f"median {np.median(x):6.1f}  p99 {np.percentile(x, 99):6.1f}  max {x.max():6.1f}"
+
+
+def bucket(n: int, edges: tuple[int, ...]) -> str:
+    for lo, hi in zip(edges, edges[1:], strict=False):
+        if n < hi:
+            return str(lo) if hi == lo + 1 else f"{lo}-{hi - 1}"
+    return f">={edges[-1]}"
+
+
+def breakdown(tm: Timed, best: np.ndarray) -> None:
+    """Per category of cycle: count, median and p99 of the per-cycle minimum, and its share of the slowest 1 %."""
+    slow = best >= np.percentile(best, 99)
+    cats = {
+        "fallback": np.where(tm.fallback, "yes", "no"),
+        "moving discs": np.array([bucket(int(k), (0, 1, 2, 3, 5)) for k in tm.n_moving]),
+        "candidate segments": np.array([bucket(int(k), (0, 3, 6, 10, 15)) for k in tm.n_segments]),
+        "escape active": np.where(tm.escape, "yes", "no"),
+    }
+    for name, lab in cats.items():
+        for v in sorted(set(lab.tolist()), key=lambda s: int(s.lstrip(">=").split("-")[0]) if s[-1].isdigit() else s):
+            sel = lab == v
+            x = best[sel]
+            print(f"  {name:19s} {v:>6s}: {sel.sum():5d} cycles, min-of-K median {np.median(x):6.1f} us, "
+                  f"p99 {np.percentile(x, 99):6.1f} us; {int((sel & slow).sum()):3d} of the {int(slow.sum())} "
+                  f"slowest 1 %")
+    combos: dict[tuple[str, ...], int] = {}
+    for i in np.flatnonzero(slow):
+        key = tuple(f"{name} {lab[i]}" for name, lab in cats.items())
+        combos[key] = combos.get(key, 0) + 1
+    for key, count in sorted(combos.items(), key=lambda kv: -kv[1]):
+        print(f"  slowest 1 %: {count:3d} x {', '.join(key)}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--cycles", type=int, default=2000)
     ap.add_argument("--env-type", default="dynamic")
     ap.add_argument("--velocity-noise", type=float, default=0.0,
                     help="a new measured-velocity offset each cycle, uniform +- this (m/s, rad/s)")
+    ap.add_argument("--repeats", type=int, default=1,
+                    help="run each cycle this many times from the same state; report the per-cycle minimum")
+    ap.add_argument("--baseline", default=None,
+                    help="another version of runtime/control/shield.py, timed interleaved with this one")
     a = ap.parse_args()
+    if a.repeats < 1:
+        raise SystemExit("bench_shield: --repeats must be >= 1")
     rng = np.random.default_rng(0)
     noise = rng.uniform(-a.velocity_noise, a.velocity_noise, (a.cycles, 2))
     data = scans(a.env_type, a.cycles)
-    sh = SafetyShield(ACTIONS, ShieldParams())
+    n, k_rep = len(data), a.repeats
+    versions = {"current": Timed(SafetyShield, ShieldParams, n, k_rep)}
+    if a.baseline:
+        versions = {"baseline": Timed(*load_shield_class(a.baseline), n, k_rep), **versions}
+    ref = SafetyShield(ACTIONS, ShieldParams()) if k_rep > 1 or a.baseline else None
     q = np.linspace(0, 1, len(ACTIONS))
     inc = 2 * np.pi / 720
-    for r, pose, t in data[:50]:
-        sh.select(q, r, -np.pi, inc, 0.4, 0.0, pose, t)
-    sh.reset()
-    times = np.empty(len(data))
-    moving = 0
+    for tm in versions.values():
+        for r, pose, t in data[:50]:
+            tm.sh.select(q, r, -np.pi, inc, 0.4, 0.0, pose, t)
+        tm.sh.reset()
+    ref_decisions = []
     for i, (r, pose, t) in enumerate(data):
-        if t == 0.0:
-            sh.reset()
         v0, w0 = 0.4 + float(noise[i, 0]), float(noise[i, 1])
-        t0 = time.perf_counter()
-        d = sh.select(q, r, -np.pi, inc, v0, w0, pose, t)
-        times[i] = time.perf_counter() - t0
-        moving += d.n_moving
-    us = times * 1e6
-    print(f"shield cycle ({a.env_type}, {len(data)} scans of 720 beams, {len(ACTIONS)} actions, "
-          f"{ShieldParams().steps} steps, velocity noise {a.velocity_noise:g}): median {np.median(us):.1f} us, "
-          f"p99 {np.percentile(us, 99):.1f} us, max {us.max():.1f} us; moving obstacles tracked per cycle: "
-          f"{moving / len(data):.1f}")
+        for tm in versions.values():
+            if t == 0.0:
+                tm.sh.reset()
+            if k_rep > 1:
+                tm.save()
+        for rep in range(k_rep):
+            for tm in versions.values():
+                tm.run(i, rep, q, r, inc, v0, w0, pose, t)
+        if ref is not None:
+            if t == 0.0:
+                ref.reset()
+            ref_decisions.append(decision_key(ref.select(q, r, -np.pi, inc, v0, w0, pose, t)))
+    for name, tm in versions.items():
+        us = tm.wall[:, 0]
+        label = f" [{name}]" if a.baseline else ""
+        print(f"shield cycle ({a.env_type}, {n} scans of 720 beams, {len(ACTIONS)} actions, "
+              f"{ShieldParams().steps} steps, velocity noise {a.velocity_noise:g}){label}: median {np.median(us):.1f} "
+              f"us, p99 {np.percentile(us, 99):.1f} us, max {us.max():.1f} us; moving obstacles tracked per cycle: "
+              f"{tm.n_moving.sum() / n:.1f}")
+        if ref is not None and tm.decisions != ref_decisions:
+            bad = next(i for i, (x, y) in enumerate(zip(tm.decisions, ref_decisions, strict=True)) if x != y)
+            raise SystemExit(f"bench_shield: [{name}] cycle {bad} decided {tm.decisions[bad]}, one call per cycle "
+                             f"{ref_decisions[bad]}")
+    if k_rep == 1:
+        return
+    for name, tm in versions.items():
+        best = tm.wall.min(axis=1)
+        print(f"[{name}] min of {k_rep} repeats per cycle, wall us: {pct(best)}; thread CPU us (min of {k_rep}): "
+              f"{pct(tm.cpu.min(axis=1))}; fallback {tm.fallback.mean():.1%} of cycles, escape {tm.escape.mean():.1%}, "
+              f"candidate segments {tm.n_segments.mean():.1f} per cycle")
+        breakdown(tm, best)
+    if a.baseline:
+        ratio = versions["current"].wall.min(axis=1) / versions["baseline"].wall.min(axis=1)
+        print(f"current / baseline per cycle (min of {k_rep}): median {np.median(ratio):.2f}, "
+              f"p1 {np.percentile(ratio, 1):.2f}, p99 {np.percentile(ratio, 99):.2f}")
 
 
 if __name__ == "__main__":

@@ -96,6 +96,9 @@ CLEARANCE_TIE_M = 0.002
 
 _NO_RETURN = 1.0e3  # m: where a sector without a return is put (beyond every reach)
 
+#: the tracker searches each centroid's nearest previous one with numpy from this many (current x previous) pairs
+_MATCH_PAIRS_NUMPY = 30
+
 #: m^2: |X - p|^2 - reach^2 values this close to zero are recomputed in the product of the admissibility check's
 #: shape before they rank the fallback (SafetyShield._static_violations); rounding differences between products of
 #: different shapes are ~1e-14 here
@@ -243,6 +246,9 @@ class SafetyShield:
         self._static_first: tuple[np.ndarray, np.ndarray] | None = None
         self._static_vals = np.empty(n_t * n_a)
         self._violations = np.ones((n_t + 1, n_a), bool)  # steps_clear's buffer: rows 0..T-1 written per call
+        # the same for the first k_static steps alone (_steps_clear_early): rows 0..k_static-1 written per call
+        self._violations_early = np.ones((self._k_static + 1, n_a), bool)
+        self._violations_early_rows = self._violations_early[: self._k_static]
         self._t_static = float(self.t[self._k_static - 1]) if self._k_static else 0.0
         self._reach_static = p.margin_m + p.robot_radius_m  # a static point's violation distance (centre)
         self._reach_static2 = np.array(self._reach_static * self._reach_static)  # 0-d: see _reach_0d
@@ -276,7 +282,7 @@ class SafetyShield:
         self.in_place = np.nonzero(self.actions[:, 0] == 0.0)[0]
         self._action_list = [(float(v), float(w)) for v, w in self.actions]
         self._geom: dict[tuple[int, float, float], _ScanLayout] = {}
-        self._none_c, self._none_r, self._no_mask = np.zeros(0, complex), np.zeros(0), np.zeros(0, bool)
+        self._none_c, self._none_r = np.zeros(0, complex), np.zeros(0)
         self._no_rows = np.zeros((0, 3))
         self._n_actions = n_a
         self._all_ok = np.ones(n_a, bool)  # copied, never handed out
@@ -290,7 +296,10 @@ class SafetyShield:
         self._last_rf = np.zeros(0)
         self._last_geom: _ScanLayout | None = None
         self._last_discs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-        self._last_mover_mask: np.ndarray | None = None  # (sectors,) the last cycle's sectors of tracked movers
+        # the last cycle's tracked movers' segments (indices, every segment's sector count) and, once built, their
+        # (sectors,) mask (_mover_mask)
+        self._mover_segments: tuple[np.ndarray, np.ndarray] | None = None
+        self._mover_mask_cache: np.ndarray | None = None
         self._v0w0 = (0.0, 0.0)  # the last cycle's measured (v, omega)
         # the (v, omega) the rollout buffers (and the complex copy _traj) hold, None: not computed. The rollouts
         # depend on nothing else, so a cycle whose measured velocity equals the last computed one's (a robot at
@@ -303,6 +312,7 @@ class SafetyShield:
 
     def reset(self) -> None:
         self._prev_c: list[complex] = []  # previous cycle's candidate centroids, odometry frame (x + iy)
+        self._prev_ca = self._none_c  # the same as an array (the vectorised nearest-centroid search)
         self._prev_v: list[complex] = []  # their velocities
         self._prev_k: list[int] = []  # their cycles in a row above min_speed_mps
         self._prev_t = 0.0
@@ -322,9 +332,10 @@ class SafetyShield:
 
     # --- moving obstacles ------------------------------------------------------------------------------
     def _moving(self, g: _ScanLayout, rf: np.ndarray, z: np.ndarray, pose: tuple[float, float, float],
-                t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Moving segments as discs in the robot frame: centre (K,) complex, velocity (K,) complex, radius
-        (K,), and a (sectors,) mask of the sectors that belong to them (not used as static points).
+        (K,). Their segments are kept for :meth:`_mover_mask` (the sectors that belong to them), which only
+        escape and the non-default ``moving_points_static`` / ``moving_margin_scale`` read.
 
         Points are complex numbers x + iy: one array operation instead of two per step."""
         p = self.p
@@ -359,29 +370,39 @@ class SafetyShield:
         cand = keep.nonzero()[0]
         kz = cz[cand]
         rot = complex(math.cos(pose[2]), math.sin(pose[2]))
-        cur = (kz * rot + complex(pose[0], pose[1])).tolist()  # centroids in the odometry frame
+        cur_a = kz * rot + complex(pose[0], pose[1])  # centroids in the odometry frame
+        cur = cur_a.tolist()
         prev, dt = self._prev_c, t - self._prev_t
         if not prev or not cur or dt <= 1e-3 or dt > TRACK_MAX_AGE_S:  # nothing recent to match: new tracks
-            self._prev_c, self._prev_v, self._prev_t = cur, [0j] * len(cur), t
+            self._prev_c, self._prev_ca, self._prev_v, self._prev_t = cur, cur_a, [0j] * len(cur), t
             self._prev_k = [0] * len(cur)
-            return self._none_c, self._none_c, self._none_r, self._no_mask
-        # a handful of candidates (2-6 in the benchmark's worlds): plain Python beats ~25 numpy calls here
+            return self._none_c, self._none_c, self._none_r
+        # a handful of candidates (2-6 in most of the benchmark's cycles): plain Python beats ~25 numpy calls;
+        # the nearest previous centroid of each is a Python search over the pairs, or one numpy pass when there
+        # are many pairs (a crowd: 10 x 10 take ~18 us in Python, ~7 us so)
+        nearest = self._nearest(cur_a, prev) if len(cur) * len(prev) >= _MATCH_PAIRS_NUMPY else None
         a = p.velocity_smoothing
         gain = (1 - a) / dt
         prev_v, prev_k, confirm = self._prev_v, self._prev_k, p.confirm_cycles
+        gate, min_speed, max_speed = p.gate_m, p.min_speed_mps, p.max_speed_mps
         vel: list[complex] = []
         streak: list[int] = []
         moving: list[int] = []
         for i, c in enumerate(cur):
-            dist = [abs(c - b) for b in prev]
-            j = dist.index(min(dist))  # nearest previous centroid (the first on a tie)
+            if nearest is None:
+                dist = [abs(c - b) for b in prev]
+                j = dist.index(min(dist))  # nearest previous centroid (the first on a tie)
+                dj = dist[j]
+            else:
+                j = nearest[i]
+                dj = abs(c - prev[j])  # the Python value, as in the search above
             v = 0j
             k = 0
-            if dist[j] < p.gate_m:
+            if dj < gate:
                 v = gain * (c - prev[j]) + a * prev_v[j]
                 sp = abs(v)
-                if sp >= p.min_speed_mps:
-                    v = v * min(p.max_speed_mps / max(sp, 1e-9), 1.0)  # capped
+                if sp >= min_speed:
+                    v = v * min(max_speed / max(sp, 1e-9), 1.0)  # capped
                     # moving only after confirm_cycles cycles in a row above min_speed_mps: one centroid jump
                     # (a segment that split or merged differently, sectors that rotated with the robot turning
                     # in place) is no person
@@ -392,15 +413,36 @@ class SafetyShield:
                     v = 0j  # too slow to tell from noise
             vel.append(v)
             streak.append(k)
-        self._prev_c, self._prev_v, self._prev_t, self._prev_k = cur, vel, t, streak
+        self._prev_c, self._prev_ca, self._prev_v, self._prev_t, self._prev_k = cur, cur_a, vel, t, streak
         if not moving:
-            return self._none_c, self._none_c, self._none_r, self._no_mask
+            return self._none_c, self._none_c, self._none_r
         mv = np.array(moving)
         seg = cand[mv]
-        flag = np.zeros(len(starts), bool)
-        flag[seg] = True
+        self._mover_segments = (seg, counts)
         mvel = np.array([vel[i] for i in moving]) / rot  # back to the robot frame
-        return kz[mv], mvel, 0.5 * width[seg] + 0.05, np.repeat(flag, counts)
+        return kz[mv], mvel, 0.5 * width[seg] + 0.05
+
+    def _nearest(self, cur_a: np.ndarray, prev: list[complex]) -> list[int] | None:
+        """Each centroid's nearest previous centroid (index), the same as the Python search, from one (C, P)
+        table of distances; None (search in Python) where two previous centroids are within 1e-9 of the
+        nearest's distance: numpy's complex abs need not round like Python's, so a near tie is left to it."""
+        dist = np.abs(np.subtract.outer(cur_a, self._prev_ca))
+        best = np.minimum.reduce(dist, axis=1)
+        best *= 1 + 1e-9
+        best += 1e-12
+        if np.count_nonzero(dist <= best[:, None]) != len(best):  # a near tie (or a nan): the Python search
+            return None
+        nearest: list[int] = dist.argmin(axis=1).tolist()
+        return nearest
+
+    def _mover_mask(self) -> np.ndarray | None:
+        """(sectors,) the last cycle's sectors of tracked movers, None when there is none; built on demand."""
+        if self._mover_mask_cache is None and self._mover_segments is not None:
+            seg, counts = self._mover_segments
+            flag = np.zeros(len(counts), bool)
+            flag[seg] = True
+            self._mover_mask_cache = np.repeat(flag, counts)
+        return self._mover_mask_cache
 
     # --- the cycle -------------------------------------------------------------------------------------
     def _rollouts(self, v0: float, w0: float) -> None:
@@ -448,15 +490,16 @@ class SafetyShield:
         self._rf_min = rf_min
         n_moving = 0
         mz = mvel = mrad = self._none_c
-        self._last_mover_mask = None
+        self._mover_segments = self._mover_mask_cache = None
+        mover_mask = None
         near_is_reach = True  # near is exactly rf < reach (a tracked segment's points were not taken out)
         if p.track_moving:
-            mz, mvel, mrad, mask = self._moving(g, rf, np.multiply(rf, g.direction, out=g.z), pose, t)
+            mz, mvel, mrad = self._moving(g, rf, np.multiply(rf, g.direction, out=g.z), pose, t)
             n_moving = len(mz)
-            if n_moving:
-                self._last_mover_mask = mask
-            if n_moving and not p.moving_points_static:
-                near &= ~mask  # the old rule: a tracked segment's points only as its predicted disc
+            if n_moving and (not p.moving_points_static or self._moving_margin < p.margin_m):
+                mover_mask = self._mover_mask()  # not None: there are movers
+            if mover_mask is not None and not p.moving_points_static:
+                near &= ~mover_mask  # the old rule: a tracked segment's points only as its predicted disc
                 near_is_reach = False
         # the rollouts are computed when something is near enough to need them (often nothing is)
         self._v0w0 = (v0, w0)
@@ -473,8 +516,9 @@ class SafetyShield:
             # the loop turned into a point at range_min) does not relax the check against every other point.
             # Folded into the last column, compared squared: |x - p|^2 - reach_i^2 < 0.
             last = np.multiply(rf, rf, out=g.cols_c)
-            if n_moving and self._moving_margin < p.margin_m:  # tracked people's points: their own margin
-                reach_i = np.minimum(rf - 0.01, np.where(mask, self._moving_margin + p.robot_radius_m, reach_s))
+            if mover_mask is not None and self._moving_margin < p.margin_m:  # tracked people's points: own margin
+                reach_i = np.minimum(rf - 0.01, np.where(mover_mask, self._moving_margin + p.robot_radius_m,
+                                                         reach_s))
                 last -= np.where(reach_i > 0, reach_i * reach_i, -1.0)  # <= 0: no distance can be below it
             elif rf_min - 0.01 >= reach_s:  # no point inside reach_s + 1 cm (most cycles): every reach_i is reach_s
                 last -= self._reach_static2
@@ -631,6 +675,9 @@ class SafetyShield:
             return np.full(n_a, n_t, dtype=np.int64)
         viol = self._violations  # (T + 1, A), the last row True: argmax is the first violation or T (none)
         if self._last_near is not None:
+            early = self._steps_clear_early(mviol)
+            if early is not None:
+                return early
             self._ensure_rollouts()
             self._static_violations(viol[:n_t])
             if mviol is not None:
@@ -638,6 +685,34 @@ class SafetyShield:
         else:
             viol[:n_t] = mviol
         steps: np.ndarray = viol.argmax(axis=0)
+        return steps
+
+    def _steps_clear_early(self, mviol: np.ndarray | None) -> np.ndarray | None:
+        """steps_clear when every action's rollout violates within the first k_static steps (the usual case of a
+        cycle with nothing admissible): then the admissibility check's static violations and the discs' give
+        it, without the product of the later steps against every point within reach. None otherwise, and where
+        a static value of those steps is within STATIC_TIE of its threshold (_static_violations then computes
+        the whole horizon as one product, and its first steps could differ from the check's in the last bit)."""
+        ks, n_a = self._k_static, self._n_actions
+        if not 0 < ks < self.p.steps:
+            return None
+        rows = self._violations_early_rows
+        first = self._static_first
+        if first is None:  # no point within the first steps' reach: only the discs can violate there
+            if mviol is None:
+                return None
+            np.copyto(rows, mviol[:ks])
+        else:
+            d2, viol_first = first
+            gap = np.subtract(d2, self._neg_norm2_static)
+            if float(np.minimum.reduce(np.abs(gap, out=gap))) <= STATIC_TIE:
+                return None
+            np.copyto(rows, viol_first.reshape(ks, n_a))
+            if mviol is not None:
+                rows |= mviol[:ks]
+        steps: np.ndarray = self._violations_early.argmax(axis=0)  # the first violation, or ks (none)
+        if int(steps.max()) >= ks:  # an action clear over the first steps: the later ones decide its count
+            return None
         return steps
 
     def _static_violations(self, out: np.ndarray) -> None:
@@ -729,10 +804,11 @@ class SafetyShield:
         # runtime loop turns invalid beams into points at range_min, and escaping those would override the
         # policy every cycle (the admissibility check still keeps the robot from closing in on them)
         sel = near & (self._last_rf >= p.robot_radius_m)
-        if self._last_mover_mask is not None:
+        mover_mask = self._mover_mask()
+        if mover_mask is not None:
             # people passing close are the discs' business: escaping their points made the robot dodge every
             # passer-by in a corridor flow (docs/shield.md)
-            sel = sel & ~self._last_mover_mask
+            sel = sel & ~mover_mask
         rf = self._last_rf[sel]
         if not len(rf) or float(rf.min()) - p.robot_radius_m >= p.margin_m:
             return ok

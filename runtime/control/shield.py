@@ -96,6 +96,8 @@ CLEARANCE_TIE_M = 0.002
 
 _NO_RETURN = 1.0e3  # m: where a sector without a return is put (beyond every reach)
 
+_FLOAT64 = np.dtype(np.float64)
+
 #: the tracker searches each centroid's nearest previous one with numpy from this many (current x previous) pairs
 _MATCH_PAIRS_NUMPY = 30
 
@@ -272,6 +274,10 @@ class SafetyShield:
         self._radius_cm_0d = np.array(p.robot_radius_m + 0.01)
         self._horizon_0d = np.array(p.horizon_s)
         self._moving_margin_0d = np.array(p.moving_margin_scale * p.margin_m)
+        # the discs' cull per step (admissible): kept while |c_s| - radius < (v t_s + robot radius + margin_m)
+        # (1 + 1e-9) + 1e-9 at some step s, as v * _t_cull + _reach_moving_cull
+        self._t_cull = self.t * (1 + 1e-9)
+        self._reach_moving_cull = np.array((p.robot_radius_m + p.margin_m) * (1 + 1e-9) + 1e-9)
         self._v_table_max = float(np.abs(self.actions[:, 0]).max())
         self._moving_margin = p.moving_margin_scale * p.margin_m  # the margin kept to tracked people
         if p.moving_rule != "hold" and self.dt + self._v_table_max / p.accel_max_mps2 > p.horizon_s + 1e-9:
@@ -295,7 +301,9 @@ class SafetyShield:
         self._static_min_clearance = np.full(n_a, np.inf)  # the same to the static points alone
         self._last_rf = np.zeros(0)
         self._last_geom: _ScanLayout | None = None
-        self._last_discs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        # the last cycle's tracked discs before the cull (centre, velocity, radius, gap) and its measured v: the
+        # max_clearance ranking (min_clearance) takes them as culled over the whole horizon, as it always did
+        self._last_movers: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float] | None = None
         # the last cycle's tracked movers' segments (indices, every segment's sector count) and, once built, their
         # (sectors,) mask (_mover_mask)
         self._mover_segments: tuple[np.ndarray, np.ndarray] | None = None
@@ -545,22 +553,28 @@ class SafetyShield:
                 ok = ~np.logical_or.reduce(viol_first.reshape(ks, self._n_actions), axis=0)
                 self._static_first = (d2, viol_first)
         mviol = None
+        self._last_movers = None
         if n_moving:
             gap = np.abs(mz) - mrad  # (K,) each disc's centre distance minus its radius, now
-            # a disc that moves |vel| H over the horizon while the robot moves at most max(|v0|, table max) H
-            # cannot come within margin_m (the largest threshold) unless this holds: the others are left out
-            # (an exact cull, like the static one)
-            travel = max(abs(v0), self._v_table_max) * p.horizon_s
-            keep = gap - np.abs(mvel) * self._horizon_0d < (travel + p.robot_radius_m + p.margin_m) * (1 + 1e-9) + 1e-9
+            # constant-velocity discs along the horizon
+            mpos = mvel[:, None] * self.t
+            mpos += mz[:, None]  # (K, T)
+            self._last_movers = (mz, mvel, mrad, gap, v0)
+            # an exact cull per step: at step s every rollout point lies within max(|v0|, table max) t_s of the
+            # robot, so a disc farther than that plus its radius, the robot's and margin_m (the largest threshold)
+            # at every step cannot violate: it is left out (half the discs of the benchmark's dynamic world)
+            limit = np.multiply(self._t_cull, max(abs(v0), self._v_table_max))
+            limit += self._reach_moving_cull  # (T,)
+            centre = np.abs(mpos)
+            centre -= mrad[:, None]
+            keep = np.logical_or.reduce(centre < limit, axis=1)
             n_keep = int(np.count_nonzero(keep))
             if n_keep:
                 self._ensure_rollouts()
                 if n_keep < len(keep):
-                    mz, mvel, mrad, gap = mz[keep], mvel[keep], mrad[keep], gap[keep]
-                # constant-velocity discs along the horizon, laid out (K, T, A): the minimum over the discs is
-                # then an elementwise minimum of K (T, A) planes, not a reduction along a short last axis
-                mpos = mvel[:, None] * self.t
-                mpos += mz[:, None]  # (K, T)
+                    mpos, mrad, gap = mpos[keep], mrad[keep], gap[keep]
+                # laid out (K, T, A): the minimum over the discs is then an elementwise minimum of K (T, A)
+                # planes, not a reduction along a short last axis
                 dm = np.abs(self._trajectory() - mpos[:, :, None])
                 # each disc's own threshold: the margin, or its present clearance - 1 cm when already closer
                 thr_k = gap - self._radius_cm_0d
@@ -577,7 +591,6 @@ class SafetyShield:
                 ok &= self._passive_ok(mpos, reach_k) if passive else hold_ok
         self._last_mviol = mviol
         self._last_rf, self._last_geom = rf, g
-        self._last_discs = (mz, mvel, mrad) if mviol is not None else None
         self._steps_clear = None
         self._min_clearance = None
         return ok, n_moving
@@ -643,15 +656,33 @@ class SafetyShield:
             np.maximum(d2, 0.0, out=d2)
             clear = np.sqrt(d2.reshape(n_t, n_a).min(axis=0)) - p.robot_radius_m
             self._static_min_clearance = clear.copy()
-        if self._last_discs is not None:
+        discs = self._horizon_discs()
+        if discs is not None:
             self._ensure_rollouts()
-            mz, mvel, mrad = self._last_discs
+            mz, mvel, mrad = discs
             mpos = mvel[:, None] * self.t
             mpos += mz[:, None]
             dm = np.abs(self._trajectory() - mpos[:, :, None])
             dm -= (mrad + p.robot_radius_m)[:, None, None]
             np.minimum(clear, np.minimum.reduce(np.minimum.reduce(dm, axis=0), axis=0), out=clear)
         return clear
+
+    def _horizon_discs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The last cycle's discs that can come within margin_m over the horizon, by the whole-horizon bound: a
+        disc that moves |vel| H while the robot moves at most max(|v0|, table max) H (None: none can). Looser
+        than admissible()'s per-step cull; min_clearance keeps this set so that its values stay as they were."""
+        if self._last_movers is None:
+            return None
+        p = self.p
+        mz, mvel, mrad, gap, v0 = self._last_movers
+        travel = max(abs(v0), self._v_table_max) * p.horizon_s
+        keep = gap - np.abs(mvel) * self._horizon_0d < (travel + p.robot_radius_m + p.margin_m) * (1 + 1e-9) + 1e-9
+        n_keep = int(np.count_nonzero(keep))
+        if not n_keep:
+            return None
+        if n_keep < len(keep):
+            mz, mvel, mrad = mz[keep], mvel[keep], mrad[keep]
+        return mz, mvel, mrad
 
     def _ensure_rollouts(self) -> None:
         """The rollouts of the last cycle's measured (v, omega) in the buffers (computed unless they hold them)."""
@@ -746,7 +777,8 @@ class SafetyShield:
     def select(self, q: np.ndarray, ranges: np.ndarray, angle_min: float, angle_increment: float, v0: float,
                w0: float, pose: tuple[float, float, float] = (0.0, 0.0, 0.0), t: float = 0.0) -> ShieldDecision:
         """Best-Q admissible action for one robot; q (A,) the policy's Q-values."""
-        q = np.asarray(q, dtype=np.float64).reshape(-1)
+        if type(q) is not np.ndarray or q.dtype is not _FLOAT64 or q.ndim != 1:  # (a 1-D float64 array as is)
+            q = np.asarray(q, dtype=np.float64).reshape(-1)
         ok, n_moving = self.admissible(ranges, angle_min, angle_increment, v0, w0, pose, t)
         best = int(q.argmax())
         n_ok = int(np.count_nonzero(ok))
@@ -756,13 +788,14 @@ class SafetyShield:
                 v, w = self._action_list[best]
                 return ShieldDecision(best, v, w, False, False, n_ok, n_moving)
             i = int(np.where(cand, q, -np.inf).argmax())
-            return ShieldDecision(i, float(self.actions[i, 0]), float(self.actions[i, 1]), i != best, False, n_ok,
-                                  n_moving)
+            v, w = self._action_list[i]
+            return ShieldDecision(i, v, w, i != best, False, n_ok, n_moving)
         cand = self.hold_turn(self.fallback_candidates(), q)
-        i = int(np.where(cand, q, -np.inf).argmax()) if cand.any() else -1
+        i = int(np.where(cand, q, -np.inf).argmax()) if np.count_nonzero(cand) else -1
         if i < 0:  # brake_turn with no in-place entry in the table: brake, no turn
             return ShieldDecision(-1, 0.0, 0.0, True, True, 0, n_moving)
-        return ShieldDecision(i, float(self.actions[i, 0]), float(self.actions[i, 1]), i != best, True, 0, n_moving)
+        v, w = self._action_list[i]
+        return ShieldDecision(i, v, w, i != best, True, 0, n_moving)
 
     def fallback_candidates(self) -> np.ndarray:
         """(A,) the actions the fallback picks among (the best Q of them) after a cycle with none admissible:
@@ -847,7 +880,7 @@ class SafetyShield:
             self._turn = float(np.sign(w[int(np.where(cand, q, -np.inf).argmax())]))
             return cand
         held: np.ndarray = cand & (np.sign(w) == self._turn)
-        return held if held.any() else cand
+        return held if np.count_nonzero(held) else cand
 
 
 class _ScanLayout:

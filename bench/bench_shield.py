@@ -1,7 +1,7 @@
 """Time one safety-shield cycle (hdlrm.runtime.control.shield) on scans from the fast simulator's worlds.
 
     python bench/bench_shield.py [--cycles 2000] [--env-type dynamic] [--velocity-noise 0.01]
-                                 [--repeats K] [--baseline OLD_SHIELD.py]
+                                 [--repeats K] [--passes P] [--baseline OLD_SHIELD.py]
 
 Scans are cast with the simulator's exact LiDAR (720 beams) at the scenario start and along a straight
 drive, so the moving-obstacle tracker sees real frame-to-frame pedestrian motion. Reports the median, p99
@@ -21,7 +21,9 @@ which leaves out the time the thread waited for a core), then a breakdown by wha
 taken or not, moving discs, candidate segments of the tracker, escape active (the robot inside the margin of
 a static point in a cycle with admissible actions). The first line stays the single-call measurement (the
 first repeat of each cycle). Every repeat's decision is checked against one call per cycle on a second
-shield.
+shield. ``--passes P`` runs the whole sequence P times (fresh shields, the same states) and takes the minimum
+over all P x K runs of a cycle: on a machine shared with other jobs the repeats of one cycle follow each other
+within a millisecond, so a co-running job slows them alike; passes seconds apart see other phases of it.
 
 ``--baseline FILE`` loads another version of runtime/control/shield.py (e.g. ``git show
 070701a:runtime/control/shield.py > /tmp/shield_before.py``) and times it interleaved with the current one,
@@ -81,7 +83,9 @@ class Timed:
     """One shield version under the bench: per cycle and repeat the wall and CPU time, and what the cycle did."""
 
     def __init__(self, cls: Any, params_cls: Any, n: int, repeats: int):
-        self.sh = cls(ACTIONS, params_cls())
+        self.make = lambda: cls(ACTIONS, params_cls())
+        self.sh = self.make()
+        self.repeats = repeats  # runs of a cycle from one saved state (per pass; main sets it)
         self.wall = np.empty((n, repeats))
         self.cpu = np.empty((n, repeats))
         self.decisions: list[tuple[int, bool, bool, int, int]] = []
@@ -97,7 +101,7 @@ class Timed:
     def run(self, i: int, rep: int, q: np.ndarray, r: np.ndarray, inc: float, v0: float, w0: float,
             pose: tuple[float, float, float], t: float) -> None:
         sh = self.sh
-        if rep:  # the state before the cycle (the buffers' contents are tagged by _rollout_vw / _traj_vw)
+        if rep % self.repeats:  # the state before the cycle (the buffers are tagged by _rollout_vw / _traj_vw)
             sh.__dict__.update(self._saved)
         c0 = time.thread_time_ns()
         t0 = time.perf_counter_ns()
@@ -162,40 +166,45 @@ def main() -> None:
                     help="a new measured-velocity offset each cycle, uniform +- this (m/s, rad/s)")
     ap.add_argument("--repeats", type=int, default=1,
                     help="run each cycle this many times from the same state; report the per-cycle minimum")
+    ap.add_argument("--passes", type=int, default=1,
+                    help="run the whole sequence this many times; the minimum is over passes x repeats")
     ap.add_argument("--baseline", default=None,
                     help="another version of runtime/control/shield.py, timed interleaved with this one")
     a = ap.parse_args()
-    if a.repeats < 1:
-        raise SystemExit("bench_shield: --repeats must be >= 1")
+    if a.repeats < 1 or a.passes < 1:
+        raise SystemExit("bench_shield: --repeats and --passes must be >= 1")
     rng = np.random.default_rng(0)
     noise = rng.uniform(-a.velocity_noise, a.velocity_noise, (a.cycles, 2))
     data = scans(a.env_type, a.cycles)
-    n, k_rep = len(data), a.repeats
-    versions = {"current": Timed(SafetyShield, ShieldParams, n, k_rep)}
+    n, k_rep, n_pass = len(data), a.repeats, a.passes
+    versions = {"current": Timed(SafetyShield, ShieldParams, n, k_rep * n_pass)}
     if a.baseline:
-        versions = {"baseline": Timed(*load_shield_class(a.baseline), n, k_rep), **versions}
-    ref = SafetyShield(ACTIONS, ShieldParams()) if k_rep > 1 or a.baseline else None
+        versions = {"baseline": Timed(*load_shield_class(a.baseline), n, k_rep * n_pass), **versions}
+    for tm in versions.values():
+        tm.repeats = k_rep
+    ref = SafetyShield(ACTIONS, ShieldParams()) if k_rep * n_pass > 1 or a.baseline else None
     q = np.linspace(0, 1, len(ACTIONS))
     inc = 2 * np.pi / 720
-    for tm in versions.values():
-        for r, pose, t in data[:50]:
-            tm.sh.select(q, r, -np.pi, inc, 0.4, 0.0, pose, t)
-        tm.sh.reset()
     ref_decisions = []
-    for i, (r, pose, t) in enumerate(data):
-        v0, w0 = 0.4 + float(noise[i, 0]), float(noise[i, 1])
+    for pass_no in range(n_pass):
         for tm in versions.values():
-            if t == 0.0:
-                tm.sh.reset()
-            if k_rep > 1:
-                tm.save()
-        for rep in range(k_rep):
+            tm.sh = tm.make()
+            for r, pose, t in data[:50]:
+                tm.sh.select(q, r, -np.pi, inc, 0.4, 0.0, pose, t)
+            tm.sh.reset()
+        for i, (r, pose, t) in enumerate(data):
+            v0, w0 = 0.4 + float(noise[i, 0]), float(noise[i, 1])
             for tm in versions.values():
-                tm.run(i, rep, q, r, inc, v0, w0, pose, t)
-        if ref is not None:
-            if t == 0.0:
-                ref.reset()
-            ref_decisions.append(decision_key(ref.select(q, r, -np.pi, inc, v0, w0, pose, t)))
+                if t == 0.0:
+                    tm.sh.reset()
+                tm.save()
+            for rep in range(pass_no * k_rep, (pass_no + 1) * k_rep):
+                for tm in versions.values():
+                    tm.run(i, rep, q, r, inc, v0, w0, pose, t)
+            if ref is not None and pass_no == 0:
+                if t == 0.0:
+                    ref.reset()
+                ref_decisions.append(decision_key(ref.select(q, r, -np.pi, inc, v0, w0, pose, t)))
     for name, tm in versions.items():
         us = tm.wall[:, 0]
         label = f" [{name}]" if a.baseline else ""
@@ -207,17 +216,18 @@ def main() -> None:
             bad = next(i for i, (x, y) in enumerate(zip(tm.decisions, ref_decisions, strict=True)) if x != y)
             raise SystemExit(f"bench_shield: [{name}] cycle {bad} decided {tm.decisions[bad]}, one call per cycle "
                              f"{ref_decisions[bad]}")
-    if k_rep == 1:
+    if k_rep * n_pass == 1:
         return
+    runs = f"{k_rep} repeats x {n_pass} passes" if n_pass > 1 else f"{k_rep} repeats"
     for name, tm in versions.items():
         best = tm.wall.min(axis=1)
-        print(f"[{name}] min of {k_rep} repeats per cycle, wall us: {pct(best)}; thread CPU us (min of {k_rep}): "
+        print(f"[{name}] min of {runs} per cycle, wall us: {pct(best)}; thread CPU us (min of them): "
               f"{pct(tm.cpu.min(axis=1))}; fallback {tm.fallback.mean():.1%} of cycles, escape {tm.escape.mean():.1%}, "
               f"candidate segments {tm.n_segments.mean():.1f} per cycle")
         breakdown(tm, best)
     if a.baseline:
         ratio = versions["current"].wall.min(axis=1) / versions["baseline"].wall.min(axis=1)
-        print(f"current / baseline per cycle (min of {k_rep}): median {np.median(ratio):.2f}, "
+        print(f"current / baseline per cycle (min of {runs}): median {np.median(ratio):.2f}, "
               f"p1 {np.percentile(ratio, 1):.2f}, p99 {np.percentile(ratio, 99):.2f}")
 
 

@@ -248,7 +248,11 @@ class SafetyShield:
         self._static_first: tuple[np.ndarray, np.ndarray] | None = None
         self._static_vals = np.empty(n_t * n_a)
         self._violations = np.ones((n_t + 1, n_a), bool)  # steps_clear's buffer: rows 0..T-1 written per call
-        # the same for the first k_static steps alone (_steps_clear_early): rows 0..k_static-1 written per call
+        # the same for the first k_static steps alone (_steps_clear_early): rows 0..k_static-1 written per call;
+        # the admissibility check writes its static violations into the first, flat (_viol_first_flat)
+        self._viol_first = np.ones((self._k_static + 1, n_a), bool)
+        self._viol_first_rows = self._viol_first[: self._k_static]
+        self._viol_first_flat = self._viol_first_rows.reshape(-1)
         self._violations_early = np.ones((self._k_static + 1, n_a), bool)
         self._violations_early_rows = self._violations_early[: self._k_static]
         self._t_static = float(self.t[self._k_static - 1]) if self._k_static else 0.0
@@ -278,6 +282,7 @@ class SafetyShield:
         # (1 + 1e-9) + 1e-9 at some step s, as v * _t_cull + _reach_moving_cull
         self._t_cull = self.t * (1 + 1e-9)
         self._reach_moving_cull = np.array((p.robot_radius_m + p.margin_m) * (1 + 1e-9) + 1e-9)
+        self._disc_cull_v, self._disc_cull = math.nan, self._t_cull  # the last limits and their speed
         self._v_table_max = float(np.abs(self.actions[:, 0]).max())
         self._moving_margin = p.moving_margin_scale * p.margin_m  # the margin kept to tracked people
         if p.moving_rule != "hold" and self.dt + self._v_table_max / p.accel_max_mps2 > p.horizon_s + 1e-9:
@@ -549,8 +554,9 @@ class SafetyShield:
             if len(pts):
                 self._ensure_rollouts()
                 d2 = np.minimum.reduce(pts @ self._xy1_static, axis=0)  # |X - p|^2 - reach^2 - |X|^2, nearest p
-                viol_first = d2 < self._neg_norm2_static
-                ok = ~np.logical_or.reduce(viol_first.reshape(ks, self._n_actions), axis=0)
+                viol_first = np.less(d2, self._neg_norm2_static, out=self._viol_first_flat)
+                ok = np.logical_or.reduce(self._viol_first_rows, axis=0)
+                np.logical_not(ok, out=ok)
                 self._static_first = (d2, viol_first)
         mviol = None
         self._last_movers = None
@@ -563,8 +569,12 @@ class SafetyShield:
             # an exact cull per step: at step s every rollout point lies within max(|v0|, table max) t_s of the
             # robot, so a disc farther than that plus its radius, the robot's and margin_m (the largest threshold)
             # at every step cannot violate: it is left out (half the discs of the benchmark's dynamic world)
-            limit = np.multiply(self._t_cull, max(abs(v0), self._v_table_max))
-            limit += self._reach_moving_cull  # (T,)
+            v_max = max(abs(v0), self._v_table_max)
+            if v_max != self._disc_cull_v:  # (the table's top speed in most cycles: kept)
+                limit = np.multiply(self._t_cull, v_max)
+                limit += self._reach_moving_cull
+                self._disc_cull_v, self._disc_cull = v_max, limit
+            limit = self._disc_cull  # (T,)
             centre = np.abs(mpos)
             centre -= mrad[:, None]
             keep = np.logical_or.reduce(centre < limit, axis=1)
@@ -724,24 +734,25 @@ class SafetyShield:
         it, without the product of the later steps against every point within reach. None otherwise, and where
         a static value of those steps is within STATIC_TIE of its threshold (_static_violations then computes
         the whole horizon as one product, and its first steps could differ from the check's in the last bit)."""
-        ks, n_a = self._k_static, self._n_actions
+        ks = self._k_static
         if not 0 < ks < self.p.steps:
             return None
-        rows = self._violations_early_rows
+        early = self._violations_early  # (ks + 1, A), the last row True
         first = self._static_first
         if first is None:  # no point within the first steps' reach: only the discs can violate there
             if mviol is None:
                 return None
-            np.copyto(rows, mviol[:ks])
+            np.copyto(self._violations_early_rows, mviol[:ks])
         else:
-            d2, viol_first = first
+            d2 = first[0]
             gap = np.subtract(d2, self._neg_norm2_static)
             if float(np.minimum.reduce(np.abs(gap, out=gap))) <= STATIC_TIE:
                 return None
-            np.copyto(rows, viol_first.reshape(ks, n_a))
-            if mviol is not None:
-                rows |= mviol[:ks]
-        steps: np.ndarray = self._violations_early.argmax(axis=0)  # the first violation, or ks (none)
+            if mviol is None:
+                early = self._viol_first  # the check's violations, the same layout
+            else:
+                np.logical_or(self._viol_first_rows, mviol[:ks], out=self._violations_early_rows)
+        steps: np.ndarray = early.argmax(axis=0)  # the first violation, or ks (none)
         if int(steps.max()) >= ks:  # an action clear over the first steps: the later ones decide its count
             return None
         return steps
@@ -831,7 +842,7 @@ class SafetyShield:
         # the nearest sector outside the margin (most cycles): no point to escape from (min over all sectors
         # <= min over those selected below)
         if not p.escape or near is None or g is None or self._rf_min - p.robot_radius_m >= p.margin_m \
-                or not ok.any():
+                or not np.count_nonzero(ok):
             return ok
         # points inside the disc footprint are left out: no surface can be there without a collision, but the
         # runtime loop turns invalid beams into points at range_min, and escaping those would override the
@@ -843,7 +854,7 @@ class SafetyShield:
             # passer-by in a corridor flow (docs/shield.md)
             sel = sel & ~mover_mask
         rf = self._last_rf[sel]
-        if not len(rf) or float(rf.min()) - p.robot_radius_m >= p.margin_m:
+        if not len(rf) or float(np.minimum.reduce(rf)) - p.robot_radius_m >= p.margin_m:
             return ok
         self._ensure_rollouts()
         n_a = len(self.actions)
@@ -854,9 +865,11 @@ class SafetyShield:
         cols = slice((k - 1) * n_a, k * n_a)  # every action's rollout point at the end of the window
         d2 = np.minimum.reduce(rows @ self._xy1[:, cols], axis=0)
         d2 -= self._neg_norm2[cols]
-        clear = np.sqrt(np.maximum(d2, 0.0)) - p.robot_radius_m
+        clear = np.maximum(d2, 0.0, out=d2)
+        np.sqrt(clear, out=clear)
+        clear -= p.robot_radius_m
         out: np.ndarray = ok & (clear >= p.margin_m)
-        if out.any():
+        if np.count_nonzero(out):
             return out
         clear = np.where(ok, clear, -np.inf)
         farthest: np.ndarray = clear >= clear.max() - CLEARANCE_TIE_M

@@ -1,7 +1,7 @@
 """Time one safety-shield cycle (hdlrm.runtime.control.shield) on scans from the fast simulator's worlds.
 
     python bench/bench_shield.py [--cycles 2000] [--env-type dynamic] [--velocity-noise 0.01]
-                                 [--repeats K] [--passes P] [--baseline OLD_SHIELD.py]
+                                 [--repeats K] [--passes P] [--refine R] [--baseline OLD_SHIELD.py]
 
 Scans are cast with the simulator's exact LiDAR (720 beams) at the scenario start and along a straight
 drive, so the moving-obstacle tracker sees real frame-to-frame pedestrian motion. Reports the median, p99
@@ -24,6 +24,8 @@ first repeat of each cycle). Every repeat's decision is checked against one call
 shield. ``--passes P`` runs the whole sequence P times (fresh shields, the same states) and takes the minimum
 over all P x K runs of a cycle: on a machine shared with other jobs the repeats of one cycle follow each other
 within a millisecond, so a co-running job slows them alike; passes seconds apart see other phases of it.
+``--refine R`` adds one more pass in which the slowest 5 % of cycles (by any version's minimum so far) run R
+times, so that the tail's minimum is the cycle's own cost and not a co-running job's.
 
 ``--baseline FILE`` loads another version of runtime/control/shield.py (e.g. ``git show
 070701a:runtime/control/shield.py > /tmp/shield_before.py``) and times it interleaved with the current one,
@@ -80,14 +82,16 @@ def decision_key(d: Any) -> tuple[int, bool, bool, int, int]:
 
 
 class Timed:
-    """One shield version under the bench: per cycle and repeat the wall and CPU time, and what the cycle did."""
+    """One shield version under the bench: per cycle the single-call time, the minimum wall and CPU time over
+    all runs of it, and what the cycle did."""
 
-    def __init__(self, cls: Any, params_cls: Any, n: int, repeats: int):
+    def __init__(self, cls: Any, params_cls: Any, n: int):
         self.make = lambda: cls(ACTIONS, params_cls())
         self.sh = self.make()
-        self.repeats = repeats  # runs of a cycle from one saved state (per pass; main sets it)
-        self.wall = np.empty((n, repeats))
-        self.cpu = np.empty((n, repeats))
+        self.first = np.zeros(n)  # us: the first run of each cycle (one call, as without --repeats)
+        self.wall = np.full(n, np.inf)  # us: the minimum over all runs
+        self.cpu = np.full(n, np.inf)
+        self.runs = np.zeros(n, np.int64)
         self.decisions: list[tuple[int, bool, bool, int, int]] = []
         self.fallback = np.zeros(n, bool)
         self.n_moving = np.zeros(n, np.int64)
@@ -98,20 +102,24 @@ class Timed:
     def save(self) -> None:
         self._saved = dict(self.sh.__dict__)
 
-    def run(self, i: int, rep: int, q: np.ndarray, r: np.ndarray, inc: float, v0: float, w0: float,
+    def run(self, i: int, again: bool, q: np.ndarray, r: np.ndarray, inc: float, v0: float, w0: float,
             pose: tuple[float, float, float], t: float) -> None:
+        """Cycle i; ``again``: from the state saved before its first run in this pass (the buffers' contents
+        are tagged by _rollout_vw / _traj_vw, which the saved state puts back)."""
         sh = self.sh
-        if rep % self.repeats:  # the state before the cycle (the buffers are tagged by _rollout_vw / _traj_vw)
+        if again:
             sh.__dict__.update(self._saved)
         c0 = time.thread_time_ns()
         t0 = time.perf_counter_ns()
         d = sh.select(q, r, -np.pi, inc, v0, w0, pose, t)
         t1 = time.perf_counter_ns()
         c1 = time.thread_time_ns()
-        self.wall[i, rep] = (t1 - t0) * 1e-3
-        self.cpu[i, rep] = (c1 - c0) * 1e-3
+        wall, cpu = (t1 - t0) * 1e-3, (c1 - c0) * 1e-3
+        self.wall[i] = min(self.wall[i], wall)
+        self.cpu[i] = min(self.cpu[i], cpu)
         key = decision_key(d)
-        if rep == 0:
+        if not self.runs[i]:
+            self.first[i] = wall
             self.decisions.append(key)
             p = sh.p
             self.fallback[i] = d.fallback
@@ -120,7 +128,9 @@ class Timed:
             self.escape[i] = (not d.fallback and p.escape and sh._last_near is not None
                               and sh._rf_min - p.robot_radius_m < p.margin_m)
         elif key != self.decisions[i]:
-            raise SystemExit(f"bench_shield: cycle {i} repeat {rep} decided {key}, the first {self.decisions[i]}")
+            raise SystemExit(f"bench_shield: cycle {i} run {self.runs[i]} decided {key}, the first "
+                             f"{self.decisions[i]}")
+        self.runs[i] += 1
 
 
 def pct(x: np.ndarray) -> str:
@@ -168,25 +178,27 @@ def main() -> None:
                     help="run each cycle this many times from the same state; report the per-cycle minimum")
     ap.add_argument("--passes", type=int, default=1,
                     help="run the whole sequence this many times; the minimum is over passes x repeats")
+    ap.add_argument("--refine", type=int, default=0,
+                    help="one more pass in which the slowest 5 %% of cycles run this many times")
     ap.add_argument("--baseline", default=None,
                     help="another version of runtime/control/shield.py, timed interleaved with this one")
     a = ap.parse_args()
-    if a.repeats < 1 or a.passes < 1:
-        raise SystemExit("bench_shield: --repeats and --passes must be >= 1")
+    if a.repeats < 1 or a.passes < 1 or a.refine < 0:
+        raise SystemExit("bench_shield: --repeats and --passes must be >= 1, --refine >= 0")
     rng = np.random.default_rng(0)
     noise = rng.uniform(-a.velocity_noise, a.velocity_noise, (a.cycles, 2))
     data = scans(a.env_type, a.cycles)
     n, k_rep, n_pass = len(data), a.repeats, a.passes
-    versions = {"current": Timed(SafetyShield, ShieldParams, n, k_rep * n_pass)}
+    versions = {"current": Timed(SafetyShield, ShieldParams, n)}
     if a.baseline:
-        versions = {"baseline": Timed(*load_shield_class(a.baseline), n, k_rep * n_pass), **versions}
-    for tm in versions.values():
-        tm.repeats = k_rep
-    ref = SafetyShield(ACTIONS, ShieldParams()) if k_rep * n_pass > 1 or a.baseline else None
+        versions = {"baseline": Timed(*load_shield_class(a.baseline), n), **versions}
+    ref = SafetyShield(ACTIONS, ShieldParams()) if k_rep * n_pass > 1 or a.refine or a.baseline else None
     q = np.linspace(0, 1, len(ACTIONS))
     inc = 2 * np.pi / 720
     ref_decisions = []
-    for pass_no in range(n_pass):
+
+    def one_pass(reps: np.ndarray) -> None:
+        """The whole sequence on fresh shields (the same states as any pass), cycle i run reps[i] times."""
         for tm in versions.values():
             tm.sh = tm.make()
             for r, pose, t in data[:50]:
@@ -198,15 +210,23 @@ def main() -> None:
                 if t == 0.0:
                     tm.sh.reset()
                 tm.save()
-            for rep in range(pass_no * k_rep, (pass_no + 1) * k_rep):
+            for rep in range(int(reps[i])):  # the versions interleaved, run by run
                 for tm in versions.values():
-                    tm.run(i, rep, q, r, inc, v0, w0, pose, t)
-            if ref is not None and pass_no == 0:
+                    tm.run(i, rep > 0, q, r, inc, v0, w0, pose, t)
+            if ref is not None and len(ref_decisions) == i:
                 if t == 0.0:
                     ref.reset()
                 ref_decisions.append(decision_key(ref.select(q, r, -np.pi, inc, v0, w0, pose, t)))
+
+    for _ in range(n_pass):
+        one_pass(np.full(n, k_rep))
+    if a.refine:  # one more pass: the slowest 5 % of cycles (any version's minimum) run --refine more times
+        slowest = np.zeros(n, bool)
+        for tm in versions.values():
+            slowest |= tm.wall >= np.percentile(tm.wall, 95)
+        one_pass(np.where(slowest, a.refine, 1))
     for name, tm in versions.items():
-        us = tm.wall[:, 0]
+        us = tm.first
         label = f" [{name}]" if a.baseline else ""
         print(f"shield cycle ({a.env_type}, {n} scans of 720 beams, {len(ACTIONS)} actions, "
               f"{ShieldParams().steps} steps, velocity noise {a.velocity_noise:g}){label}: median {np.median(us):.1f} "
@@ -216,17 +236,19 @@ def main() -> None:
             bad = next(i for i, (x, y) in enumerate(zip(tm.decisions, ref_decisions, strict=True)) if x != y)
             raise SystemExit(f"bench_shield: [{name}] cycle {bad} decided {tm.decisions[bad]}, one call per cycle "
                              f"{ref_decisions[bad]}")
-    if k_rep * n_pass == 1:
+    if k_rep * n_pass == 1 and not a.refine:
         return
     runs = f"{k_rep} repeats x {n_pass} passes" if n_pass > 1 else f"{k_rep} repeats"
+    if a.refine:
+        runs += f" (+ a pass with {a.refine} runs of the slowest 5 %)"
     for name, tm in versions.items():
-        best = tm.wall.min(axis=1)
+        best = tm.wall
         print(f"[{name}] min of {runs} per cycle, wall us: {pct(best)}; thread CPU us (min of them): "
-              f"{pct(tm.cpu.min(axis=1))}; fallback {tm.fallback.mean():.1%} of cycles, escape {tm.escape.mean():.1%}, "
+              f"{pct(tm.cpu)}; fallback {tm.fallback.mean():.1%} of cycles, escape {tm.escape.mean():.1%}, "
               f"candidate segments {tm.n_segments.mean():.1f} per cycle")
         breakdown(tm, best)
     if a.baseline:
-        ratio = versions["current"].wall.min(axis=1) / versions["baseline"].wall.min(axis=1)
+        ratio = versions["current"].wall / versions["baseline"].wall
         print(f"current / baseline per cycle (min of {runs}): median {np.median(ratio):.2f}, "
               f"p1 {np.percentile(ratio, 1):.2f}, p99 {np.percentile(ratio, 99):.2f}")
 

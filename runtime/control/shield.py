@@ -219,7 +219,10 @@ class SafetyShield:
         limit = np.stack([p.accel_max_mps2 * self._tcol, p.alpha_max_radps2 * self._tcol])  # (2, T, 1)
         self._limit = np.broadcast_to(limit, (2, n_t, n_a)).reshape(2, n_t * n_a).copy()
         self._neg_limit = -self._limit
-        self._vw0 = np.zeros((2, 1))
+        # the measured (v, omega) written out over (2, T * A): an operand of the same shape takes a ufunc a third of
+        # the time of a broadcast (2, 1) one
+        self._vw0 = np.zeros((2, n_t * n_a))
+        self._vw0_v, self._vw0_w = self._vw0[0], self._vw0[1]
         self._vw_flat = np.empty((2, n_t * n_a))
         self._vw = self._vw_flat.reshape(2, n_t, n_a)  # the same memory, (2, T, A)
         self._v_steps, self._w_steps = self._vw[0], self._vw[1]
@@ -461,8 +464,8 @@ class SafetyShield:
     def _rollouts(self, v0: float, w0: float) -> None:
         """Every action's rollout points into self._xy1 / self._xy ((2, T, A) view) and -|X|^2 into _neg_norm2."""
         vw0 = self._vw0
-        vw0[0, 0] = v0
-        vw0[1, 0] = w0
+        self._vw0_v.fill(v0)
+        self._vw0_w.fill(w0)
         vw = np.subtract(self._target, vw0, out=self._vw_flat)
         np.maximum(vw, self._neg_limit, out=vw)
         np.minimum(vw, self._limit, out=vw)
@@ -594,11 +597,14 @@ class SafetyShield:
                 # |X - c| - reach < 0 as |X - c| < reach (the same test, one call less); a distance is nan only
                 # where the rollout point is, for every disc alike, so "some disc" equals "the nearest disc"
                 mviol = np.logical_or.reduce(dm < reach_k[:, None, None], axis=0)
-                hold_ok = (~np.logical_or.reduce(mviol[: self._k_moving], axis=0) if self._k_moving
-                           else self._all_ok)
-                passive = p.moving_rule == "passive" or (
-                    p.moving_rule == "hold_then_passive" and not np.count_nonzero(ok & hold_ok & self._drives))
-                ok &= self._passive_ok(mpos, reach_k) if passive else hold_ok
+                if p.moving_rule == "hold":
+                    if self._k_moving:  # ok & ~(a violation within ttc_moving_min_s), as ok > it (one call)
+                        np.greater(ok, np.logical_or.reduce(mviol[: self._k_moving], axis=0), out=ok)
+                else:
+                    hold_ok = (~np.logical_or.reduce(mviol[: self._k_moving], axis=0) if self._k_moving
+                               else self._all_ok)
+                    passive = p.moving_rule == "passive" or not np.count_nonzero(ok & hold_ok & self._drives)
+                    ok &= self._passive_ok(mpos, reach_k) if passive else hold_ok
         self._last_mviol = mviol
         self._last_rf, self._last_geom = rf, g
         self._steps_clear = None

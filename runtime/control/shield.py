@@ -246,6 +246,10 @@ class SafetyShield:
         # the first k_static steps' columns, as views made once (the admissibility check's operands)
         self._xy1_static = self._xy1[:, : self._k_static * n_a]
         self._neg_norm2_static = self._neg_norm2[: self._k_static * n_a]
+        # every action's rollout point at the end of the ttc_min_s window (escape's operands)
+        k_escape = max(self._k_static, 1)
+        self._xy1_escape = self._xy1[:, (k_escape - 1) * n_a: k_escape * n_a]
+        self._neg_norm2_escape = self._neg_norm2[(k_escape - 1) * n_a: k_escape * n_a]
         self._xy1_late = self._xy1[:, self._k_static * n_a:]  # the steps after them (the fallback's ranking)
         self._neg_norm2_late = self._neg_norm2[self._k_static * n_a:]
         self._static_first: tuple[np.ndarray, np.ndarray] | None = None
@@ -312,9 +316,9 @@ class SafetyShield:
         # the last cycle's tracked discs before the cull (centre, velocity, radius, gap) and its measured v: the
         # max_clearance ranking (min_clearance) takes them as culled over the whole horizon, as it always did
         self._last_movers: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float] | None = None
-        # the last cycle's tracked movers' segments (indices, every segment's sector count) and, once built, their
-        # (sectors,) mask (_mover_mask)
-        self._mover_segments: tuple[np.ndarray, np.ndarray] | None = None
+        # the last cycle's tracked movers' segments (indices, every segment's first sector and sector count) and,
+        # once built, their (sectors,) mask (_mover_mask)
+        self._mover_segments: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._mover_mask_cache: np.ndarray | None = None
         self._v0w0 = (0.0, 0.0)  # the last cycle's measured (v, omega)
         # the (v, omega) the rollout buffers (and the complex copy _traj) hold, None: not computed. The rollouts
@@ -434,7 +438,7 @@ class SafetyShield:
             return self._none_c, self._none_c, self._none_r
         mv = np.array(moving)
         seg = cand[mv]
-        self._mover_segments = (seg, counts)
+        self._mover_segments = (seg, starts, counts)
         mvel = np.array([vel[i] for i in moving]) / rot  # back to the robot frame
         return kz[mv], mvel, 0.5 * width[seg] + 0.05
 
@@ -454,7 +458,7 @@ class SafetyShield:
     def _mover_mask(self) -> np.ndarray | None:
         """(sectors,) the last cycle's sectors of tracked movers, None when there is none; built on demand."""
         if self._mover_mask_cache is None and self._mover_segments is not None:
-            seg, counts = self._mover_segments
+            seg, _, counts = self._mover_segments
             flag = np.zeros(len(counts), bool)
             flag[seg] = True
             self._mover_mask_cache = np.repeat(flag, counts)
@@ -854,23 +858,21 @@ class SafetyShield:
         # runtime loop turns invalid beams into points at range_min, and escaping those would override the
         # policy every cycle (the admissibility check still keeps the robot from closing in on them)
         sel = near & (self._last_rf >= p.robot_radius_m)
-        mover_mask = self._mover_mask()
-        if mover_mask is not None:
+        if self._mover_segments is not None:
             # people passing close are the discs' business: escaping their points made the robot dodge every
-            # passer-by in a corridor flow (docs/shield.md)
-            sel = sel & ~mover_mask
+            # passer-by in a corridor flow (docs/shield.md). Their few segments as slices (no sector mask).
+            seg, starts, counts = self._mover_segments
+            for first, count in zip(starts[seg].tolist(), counts[seg].tolist(), strict=True):
+                sel[first: first + count] = False
         rf = self._last_rf[sel]
         if not len(rf) or float(np.minimum.reduce(rf)) - p.robot_radius_m >= p.margin_m:
             return ok
         self._ensure_rollouts()
-        n_a = len(self.actions)
-        k = max(self._k_static, 1)
         rows = np.empty((len(rf), 3))
         np.multiply(rf[:, None], g.neg2_unit[sel], out=rows[:, :2])
         np.multiply(rf, rf, out=rows[:, 2])
-        cols = slice((k - 1) * n_a, k * n_a)  # every action's rollout point at the end of the window
-        d2 = np.minimum.reduce(rows @ self._xy1[:, cols], axis=0)
-        d2 -= self._neg_norm2[cols]
+        d2 = np.minimum.reduce(rows @ self._xy1_escape, axis=0)
+        d2 -= self._neg_norm2_escape
         clear = np.maximum(d2, 0.0, out=d2)
         np.sqrt(clear, out=clear)
         clear -= p.robot_radius_m

@@ -544,7 +544,11 @@ class SafetyShield:
                 last -= self._reach_static2
             else:
                 reach_i = np.minimum(rf - 0.01, reach_s)
-                last -= np.where(reach_i > 0, reach_i * reach_i, -1.0)
+                if rf_min - 0.01 > 0:  # every reach_i > 0 (rf_i - 0.01 >= rf_min - 0.01): no where() needed
+                    reach_i *= reach_i
+                    last -= reach_i
+                else:
+                    last -= np.where(reach_i > 0, reach_i * reach_i, -1.0)
         ks = self._k_static
         self._last_near = near if any_near else None
         self._static_first = None  # the check's per-step nearest values, when it ran on points

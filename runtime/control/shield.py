@@ -47,24 +47,26 @@ the fallback (``fallback``) is
   place does not move the disc footprint, so it never reduces static clearance.
 
 numpy only, no per-beam or per-action Python loop (the only loop is over the few candidate segments when
-they are matched to the previous cycle's); ``bench/bench_shield.py`` measures a cycle. At these sizes (180
+they are matched to the previous cycle's; from 30 current x previous pairs their nearest neighbours come from
+one numpy table); ``bench/bench_shield.py`` measures a cycle. At these sizes (180
 sectors, 22 actions x 10 steps) numpy's per-call overhead (~0.3-2 us a call, a view ~0.2 us), not
 arithmetic, is the cost, so a cycle is kept to few calls: the rollouts are one batched computation from tables
 built for the action table, static points are culled exactly to what the first ``ttc_min_s`` of any rollout
-can reach, moving discs to what can come near over the horizon, and the fallback's whole-horizon ranking
-(``steps_clear``) is computed only when needed, its first ``ttc_min_s`` taken from the admissibility check.
+can reach, moving discs to those that can come near at some step (the robot's reach grows with the step), and
+the fallback's whole-horizon ranking (``steps_clear``) is computed only when needed, its first ``ttc_min_s``
+taken from the admissibility check (which alone ranks it when every action violates there, the usual fallback).
 The per-cycle buffers and their views are made once per scan layout; the nearest sector's range (one
 reduction) settles whether anything is near, whether a point is inside its own reach and whether ``escape``
 can apply; the rollouts are reused while the measured (v, omega) repeats (a robot at rest, the simulators
 holding an action at its target speed; odometry on a robot rarely repeats). None of this changes a decision:
-tests/runtime/test_shield_equivalence.py holds every output to a record written before it. Cost per cycle
-(SafetyShield.select, 720 beams, one core of the 2-core development machine at load ~2-4, the minimum of 5
-runs of each cycle): median 45-102 us over the eight worlds with a new measured velocity each cycle
-(structured 45, maze 47, semi 63, dynamic 66, hall 68, corridor 76, circle crossing 10/20 people 77/102), p99
-~105-140 us; the slowest cycles are those that rank the fallback, track people and predict their discs at
-once. A single timed run adds the machine's noise (p99 ~130-350 us at that load). bench/bench_shield.py
-``--velocity-noise 0.01`` measures that case; without it the bench's constant velocity reuses the rollouts
-(~10 us less). ShieldedPolicy.act adds ~12 us for the runtime's one robot (VecShield.select_one).
+tests/runtime/test_shield_equivalence.py holds every output to a record written before it. Cost per cycle:
+docs/shield.md, "Cost" (bench/bench_shield.py; ``--repeats``/``--passes``/``--refine`` take each cycle's
+minimum over many runs, which leaves out the shared machine's scheduling): median 37-73 us, p99 80-136 us
+over structured, dynamic, maze and corridor at load 5-6, with a new measured velocity each cycle or not; the
+slowest cycles rank the fallback, track many segments and predict several discs at once, or escape. A single
+timed run adds the machine's noise (p99 ~150-400 us at that load). ``--velocity-noise 0.01`` is the robot's
+case; without it the bench's constant velocity reuses the rollouts. ShieldedPolicy.act adds ~12 us for the
+runtime's one robot (VecShield.select_one).
 """
 
 from __future__ import annotations

@@ -438,11 +438,14 @@ class SafetyShield:
         self._prev_c, self._prev_ca, self._prev_v, self._prev_t, self._prev_k = cur, cur_a, vel, t, streak
         if not moving:
             return self._none_c, self._none_c, self._none_r
-        mv = np.array(moving)
-        seg = cand[mv]
+        if len(moving) == len(cur):  # every candidate moves (a crowd, often): no gathers
+            seg, mz, mvel = cand, kz, np.array(vel)
+        else:
+            mv = np.array(moving)
+            seg, mz, mvel = cand[mv], kz[mv], np.array([vel[i] for i in moving])
         self._mover_segments = (seg, starts, counts)
-        mvel = np.array([vel[i] for i in moving]) / rot  # back to the robot frame
-        return kz[mv], mvel, 0.5 * width[seg] + 0.05
+        mvel /= rot  # back to the robot frame
+        return mz, mvel, 0.5 * width[seg] + 0.05
 
     def _nearest(self, cur_a: np.ndarray, prev: list[complex]) -> list[int] | None:
         """Each centroid's nearest previous centroid (index), the same as the Python search, from one (C, P)
@@ -581,7 +584,8 @@ class SafetyShield:
             self._last_movers = (mz, mvel, mrad, gap, v0)
             # an exact cull per step: at step s every rollout point lies within max(|v0|, table max) t_s of the
             # robot, so a disc farther than that plus its radius, the robot's and margin_m (the largest threshold)
-            # at every step cannot violate: it is left out (half the discs of the benchmark's dynamic world)
+            # at every step cannot violate: it is left out (in the benchmark's dynamic world half of those a
+            # whole-horizon bound keeps)
             v_max = max(abs(v0), self._v_table_max)
             if v_max != self._disc_cull_v:  # (the table's top speed in most cycles: kept)
                 limit = np.multiply(self._t_cull, v_max)
@@ -594,15 +598,15 @@ class SafetyShield:
             n_keep = int(np.count_nonzero(keep))
             if n_keep:
                 self._ensure_rollouts()
-                if n_keep < len(keep):
-                    mpos, mrad, gap = mpos[keep], mrad[keep], gap[keep]
-                # laid out (K, T, A): the minimum over the discs is then an elementwise minimum of K (T, A)
-                # planes, not a reduction along a short last axis
-                dm = np.abs(self._trajectory() - mpos[:, :, None])
                 # each disc's own threshold: the margin, or its present clearance - 1 cm when already closer
                 thr_k = gap - self._radius_cm_0d
                 np.minimum(thr_k, self._moving_margin_0d, out=thr_k)
                 reach_k = mrad + self._radius_0d + thr_k
+                if n_keep < len(keep):
+                    mpos, reach_k = mpos[keep], reach_k[keep]
+                # laid out (K, T, A): the minimum over the discs is then an elementwise minimum of K (T, A)
+                # planes, not a reduction along a short last axis
+                dm = np.abs(self._trajectory() - mpos[:, :, None])
                 # people keep coming after the robot stops: they are checked over the longer ttc_moving_min_s.
                 # |X - c| - reach < 0 as |X - c| < reach (the same test, one call less); a distance is nan only
                 # where the rollout point is, for every disc alike, so "some disc" equals "the nearest disc"

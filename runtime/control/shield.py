@@ -272,6 +272,7 @@ class SafetyShield:
         self._brake_drop = np.stack([p.accel_max_mps2 * (self._tcol - self.dt),
                                      p.alpha_max_radps2 * (self._tcol - self.dt)])  # (2, T, 1)
         self._drives = self.actions[:, 0] != 0.0
+        self._drives_list: list[bool] = self._drives.tolist()
         self.reach = p.robot_radius_m + p.margin_m + float(np.abs(self.actions[:, 0]).max()) * p.horizon_s + 0.05
         self.track_range = self.reach + p.max_speed_mps * p.horizon_s
         # the same constants as 0-d float64 arrays, for the per-cycle comparisons with float64 arrays: numpy takes
@@ -814,7 +815,13 @@ class SafetyShield:
         best = int(q.argmax())
         n_ok = int(np.count_nonzero(ok))
         if n_ok:
-            cand = self.hold_turn(self.escape(ok), q)
+            cand = self.escape(ok)
+            if self._drives_list[best] and cand[best]:  # hold_turn would keep it (a candidate that drives) and
+                if self.p.hold_turn:                     # only forget the held turn: done here, three calls less
+                    self._turn = 0.0
+                v, w = self._action_list[best]
+                return ShieldDecision(best, v, w, False, False, n_ok, n_moving)
+            cand = self.hold_turn(cand, q)
             if cand[best]:
                 v, w = self._action_list[best]
                 return ShieldDecision(best, v, w, False, False, n_ok, n_moving)

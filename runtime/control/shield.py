@@ -304,6 +304,7 @@ class SafetyShield:
         self._action_list = [(float(v), float(w)) for v, w in self.actions]
         self._geom: dict[tuple[int, float, float], _ScanLayout] = {}
         self._none_c, self._none_r = np.zeros(0, complex), np.zeros(0)
+        self._rows = np.arange(64)  # row indices for _nearest's table (grown when a scan has more candidates)
         self._no_rows = np.zeros((0, 3))
         self._n_actions = n_a
         self._all_ok = np.ones(n_a, bool)  # copied, never handed out
@@ -452,13 +453,17 @@ class SafetyShield:
         """Each centroid's nearest previous centroid (index), the same as the Python search, from one (C, P)
         table of distances; None (search in Python) where two previous centroids are within 1e-9 of the
         nearest's distance: numpy's complex abs need not round like Python's, so a near tie is left to it."""
-        dist = np.abs(np.subtract.outer(cur_a, self._prev_ca))
-        best = np.minimum.reduce(dist, axis=1)
+        dist = np.abs(cur_a[:, None] - self._prev_ca)
+        j = dist.argmin(axis=1)  # the first on a tie, as list.index(min)
+        rows = self._rows
+        if len(rows) < len(j):
+            rows = self._rows = np.arange(2 * len(j))
+        best = dist[rows[: len(j)], j]
         best *= 1 + 1e-9
         best += 1e-12
         if np.count_nonzero(dist <= best[:, None]) != len(best):  # a near tie (or a nan): the Python search
             return None
-        nearest: list[int] = dist.argmin(axis=1).tolist()
+        nearest: list[int] = j.tolist()
         return nearest
 
     def _mover_mask(self) -> np.ndarray | None:
@@ -529,7 +534,7 @@ class SafetyShield:
                 near_is_reach = False
         # the rollouts are computed when something is near enough to need them (often nothing is)
         self._v0w0 = (v0, w0)
-        ok = self._all_ok.copy()
+        ok = self._all_ok  # (shared, never written: replaced by a new array where anything is ruled out)
         reach_s = self._reach_static
         any_near = rf_min < self.reach if near_is_reach and rf_min == rf_min else bool(near.any())
         if any_near:
@@ -614,17 +619,17 @@ class SafetyShield:
                 mviol = np.logical_or.reduce(dm < reach_k[:, None, None], axis=0)
                 if p.moving_rule == "hold":
                     if self._k_moving:  # ok & ~(a violation within ttc_moving_min_s), as ok > it (one call)
-                        np.greater(ok, np.logical_or.reduce(mviol[: self._k_moving], axis=0), out=ok)
+                        ok = np.greater(ok, np.logical_or.reduce(mviol[: self._k_moving], axis=0))
                 else:
                     hold_ok = (~np.logical_or.reduce(mviol[: self._k_moving], axis=0) if self._k_moving
                                else self._all_ok)
                     passive = p.moving_rule == "passive" or not np.count_nonzero(ok & hold_ok & self._drives)
-                    ok &= self._passive_ok(mpos, reach_k) if passive else hold_ok
+                    ok = ok & (self._passive_ok(mpos, reach_k) if passive else hold_ok)
         self._last_mviol = mviol
         self._last_rf, self._last_geom = rf, g
         self._steps_clear = None
         self._min_clearance = None
-        return ok, n_moving
+        return (ok.copy() if ok is self._all_ok else ok), n_moving
 
     def _passive_ok(self, mpos: np.ndarray, reach: np.ndarray) -> np.ndarray:
         """(A,) the actions that keep clear of the moving discs (predicted centres ``mpos`` (K, T), violation

@@ -13,7 +13,7 @@ sim_bridge/task/metrics.py) is below 0.1 m what the shield did in the cycle that
   there (raw 720 beams, compared with the simulator's true clearance: sensing mismatch);
 * whether the robot was already inside the margin before the step (the per-point "do not come > 1 cm
   closer" rule), and whether the nearest scan sector was taken for a moving obstacle;
-* the kind of the nearest obstacle (wall / cylinder / pedestrian).
+* the kind of the nearest obstacle (wall / wall_tip = the free end of a zero-width wall / cylinder / pedestrian).
 
 and for every scenario the shield turns from a success into a failure: how it failed, how many cycles had no
 admissible action, how often the choice switched between fallback and policy.
@@ -53,7 +53,27 @@ def nearest_kind(sim: VecNavSim, i: int) -> tuple[str, float]:
                            np.inf).min(initial=np.inf))
     kinds = {"wall": d_wall, "cylinder": d_cyl, "pedestrian": d_ped}
     k = min(kinds, key=lambda n: kinds[n])
-    return k, kinds[k] - sim.robot.radius
+    clearance = kinds[k] - sim.robot.radius
+    if k == "wall" and free_wall_tip(w, ll, t, x, y):
+        k = "wall_tip"
+    return k, clearance
+
+
+def free_wall_tip(w: np.ndarray, ll: np.ndarray, t: np.ndarray, x: float, y: float) -> bool:
+    """Is the wall point nearest (x, y) the free end of a zero-width segment (an end on no other segment)? Such
+    a tip is invisible to the LiDAR end-on (docs/worlds.md, "Wall thickness"); with ``wall_thickness`` > 0 a
+    wall's ends are the short edges of its rectangle and nothing is a tip."""
+    real = ll > 0  # the batch pads each env's walls with zero-length segments
+    d = np.where(real, np.hypot(x - w[:, 0] - t * (w[:, 2] - w[:, 0]), y - w[:, 1] - t * (w[:, 3] - w[:, 1])), np.inf)
+    j = int(d.argmin())
+    if t[j] not in (0.0, 1.0):
+        return False
+    ex, ey = (w[j, 0], w[j, 1]) if t[j] == 0.0 else (w[j, 2], w[j, 3])
+    others = real & (np.arange(len(w)) != j)
+    o = w[others]
+    odx, ody = o[:, 2] - o[:, 0], o[:, 3] - o[:, 1]
+    tt = np.clip(((ex - o[:, 0]) * odx + (ey - o[:, 1]) * ody) / (odx * odx + ody * ody), 0.0, 1.0)
+    return not bool((np.hypot(ex - o[:, 0] - tt * odx, ey - o[:, 1] - tt * ody) < 1e-6).any())
 
 
 def scan_clearance(ranges: np.ndarray, a_min: float, inc: float, x: float, y: float, radius: float) -> float:

@@ -99,6 +99,10 @@ class WorldConfig:
     time_limit_factor: float = 3.0  # time limit = factor * shortest_path / v_max ...
     time_limit_min_s: float = 15.0  # ... but at least this
     obstacle_height: float = 1.0
+    #: Thickness (m) of every wall segment with a free end (free-standing pieces, door jambs, maze walls'
+    #: tips): such a segment becomes a rectangle this wide (geometry.thicken_free_walls); 0 = the zero-width
+    #: segments of before 2026-12-17, whose tips the LiDAR cannot see end-on. Range [0, 0.5].
+    wall_thickness: float = 0.1
     grid_resolution: float = 0.2
     robot: RobotDescription = field(default_factory=RobotDescription)
     lidar: LidarSpec = field(default_factory=LidarSpec)
@@ -144,6 +148,8 @@ def world_config_from_dict(data: dict[str, Any]) -> WorldConfig:
         if k in world:
             raise ConfigError(f"world.{k}: give the [{k}] section instead")
     cfg: WorldConfig = replace(config_loader.from_dict(WorldConfig, world, prefix="world"), robot=robot, lidar=lidar)
+    if not 0.0 <= cfg.wall_thickness <= 0.5:
+        raise ConfigError(f"world.wall_thickness = {cfg.wall_thickness}: outside [0, 0.5] m")
     bad = sorted(set(cfg.ped_behaviours) - set(BEHAVIOURS))
     if bad:
         raise ConfigError(f"pedestrians.behaviours: unknown behaviour(s) {bad} (known: {', '.join(BEHAVIOURS)})")

@@ -72,6 +72,41 @@ def box_segments(boxes: np.ndarray) -> np.ndarray:
     return np.stack(segs, axis=1).reshape(-1, 4)
 
 
+def thicken_free_walls(walls: np.ndarray, thickness: float) -> np.ndarray:
+    """(M, 4) wall segments -> the same walls with every segment that has a free end (an end on no other
+    segment: a free-standing wall piece, a door jamb, a maze wall's tip) replaced by the four edges of a
+    rectangle ``thickness`` wide, centred on the segment and spanning exactly its length.
+
+    A zero-thickness segment seen end-on is invisible to a ray-cast LiDAR: the beams either side of its tip
+    pass it, so the robot "sees" the wall only far along its side, if at all, and drives into its end (most of
+    the shield's remaining wall contacts in semi and structured were such tips, docs/worlds.md). Real walls
+    have a thickness, and a LiDAR sees their ends. Segments joined at both ends (room outlines, box edges)
+    stay as they are: nothing can see their ends. Door openings keep their width (the rectangle does not
+    reach past the segment's ends)."""
+    walls = np.asarray(walls, dtype=np.float64).reshape(-1, 4)
+    if thickness <= 0.0 or len(walls) == 0:
+        return walls
+    m = len(walls)
+    ends = np.concatenate([walls[:, :2], walls[:, 2:]])  # (2M, 2): every segment's first ends, then its second
+    d = point_segment_distance(ends[:, 0], ends[:, 1], walls)  # (2M, M)
+    own = np.concatenate([np.arange(m), np.arange(m)])
+    d[np.arange(2 * m), own] = np.inf  # a segment's own ends are on it
+    free_end = d.min(axis=1) > 1e-6
+    free = free_end[:m] | free_end[m:]
+    length = np.hypot(walls[:, 2] - walls[:, 0], walls[:, 3] - walls[:, 1])
+    free &= length > 0.0
+    if not free.any():
+        return walls
+    w = walls[free]
+    u = (w[:, 2:] - w[:, :2]) / length[free, None]
+    n = np.stack([-u[:, 1], u[:, 0]], axis=1) * (0.5 * thickness)
+    a, b = w[:, :2] + n, w[:, 2:] + n
+    c, e = w[:, 2:] - n, w[:, :2] - n
+    rect = np.stack([np.concatenate([a, b], 1), np.concatenate([b, c], 1), np.concatenate([c, e], 1),
+                     np.concatenate([e, a], 1)], axis=1).reshape(-1, 4)
+    return np.concatenate([walls[~free], rect])
+
+
 def inside_boxes(px: np.ndarray, py: np.ndarray, boxes: np.ndarray, margin: float = 0.0) -> np.ndarray:
     """(...,) bool: point inside any box grown by margin."""
     if len(boxes) == 0:

@@ -39,6 +39,7 @@ from hdlrm.sim_bridge.worlds.geometry import (
     segment_segment_distance,
     segments_cross,
     static_clearance,
+    thicken_free_walls,
 )
 from hdlrm.sim_bridge.worlds.layouts.common import Bounds, Flow, integer, uniform
 from hdlrm.sim_bridge.worlds.reachability import descend, geodesic_field, string_pull
@@ -126,7 +127,8 @@ def make_scenario(env_type: str, seed: int, config: WorldConfig | None = None) -
         walls_l, boxes_l, cyls_l, bounds, flow = world.layout(rng, cfg)
         boxes = np.array(boxes_l, dtype=np.float64).reshape(-1, 5)
         cyls = np.array(cyls_l, dtype=np.float64).reshape(-1, 3)
-        walls = np.concatenate([np.array(walls_l, dtype=np.float64).reshape(-1, 4), box_segments(boxes)])
+        walls = np.concatenate([thicken_free_walls(np.array(walls_l, dtype=np.float64).reshape(-1, 4),
+                                                   cfg.wall_thickness), box_segments(boxes)])
         sc = (world.place or _place)(rng, cfg, env_type, int(seed), walls, boxes, cyls, bounds, flow)
         if sc is not None:
             return sc

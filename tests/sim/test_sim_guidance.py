@@ -81,7 +81,6 @@ def test_online_guidance_ticks_at_the_runtime_rate_and_replans_by_its_rules() ->
     obs = sim.reset()
     g = SimGuidance("online", 4)
     assert g.cfg.rate_hz == 5.0 and g.cfg.replan_period_s == 1.0  # [guidance]'s defaults, from one place
-    rng = np.random.default_rng(0)
     prev = None
     changed_off_tick = 0
     for k in range(60):
@@ -90,9 +89,10 @@ def test_online_guidance_ticks_at_the_runtime_rate_and_replans_by_its_rules() ->
         if prev is not None and k % 2 == 1:
             changed_off_tick += int((out["goal"] != prev).any(axis=1).sum())
         prev = out["goal"].copy()
-        obs, _, _, _, info = sim.step(rng.integers(0, len(ACTIONS), 4))
-        if info["done"].any():
-            prev = None  # a new episode's goal
+        # standing (action 0 = (0, 0)): no episode can end within the 6 s; a random drive can collide, and a new
+        # episode restarts the map's count below
+        obs, _, _, _, info = sim.step(np.zeros(4, dtype=np.int64))
+        assert not info["done"].any()
     assert changed_off_tick == 0  # held between ticks
     assert g.maps is not None and (g.maps.updates == 30).all()  # one scan integrated per tick
     # 60 steps = 6 s: every env planned once at its first tick and then about every second (a periodic replan

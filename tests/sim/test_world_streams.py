@@ -1,15 +1,20 @@
 """Every registered world keeps today's RNG stream: scenarios for fixed seeds hash to digests recorded from the
 code before the worlds were split into modules and a registry (commit c674e6b). A changed digest means a changed
-scenario for a seed that training runs and the published results use."""
+scenario for a seed that training runs and the published results use.
+
+With ``wall_thickness = 0`` every world still gives exactly those scenarios (the geometry every result before
+2026-12-17 was measured on); the default thickness changes only the worlds with free wall ends, whose new
+scenarios are pinned in :data:`PINNED_THICK` (docs/worlds.md, "Wall thickness")."""
 
 from __future__ import annotations
 
 import hashlib
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from hdlrm.sim_bridge.worlds import ENV_TYPES, make_scenario
+from hdlrm.sim_bridge.worlds import ENV_TYPES, default_config, make_scenario
 
 SEEDS = (0, 1, 7, 1_000_000, 1_000_042)
 
@@ -26,6 +31,14 @@ PINNED = {
                         "53b71f6db8b06ddd"),
     "square_crossing": ("dd509e0dff09c19a", "0753b2dae3710280", "b1354628102a4902", "f7de1412f4e2920a",
                         "9635456a7f8c4fef"),
+}
+
+#: The worlds with free wall ends at the default ``wall_thickness`` (0.1 m), recorded when it was introduced;
+#: every other world's default scenarios are the PINNED ones.
+PINNED_THICK = {
+    "structured": ("63b5b6c1c6b9c44e", "69f608c1fccb2eaf", "47a86deaf5ea3cea", "662ab280c6c0949d", "8a458f702deb72bc"),
+    "semi": ("bc38187dfe54624c", "776a852cd7a51889", "ef0a68d7fb8c8f11", "bfe5cfd4dc63a7b2", "dc888f43e726be31"),
+    "maze": ("c5a4535f601d3c5d", "f6c348d9afa6f6af", "036d4f6ec2ee1000", "cbd8cb72595d70e6", "435f7c482fa7b6c8"),
 }
 
 
@@ -64,4 +77,11 @@ def test_every_env_type_is_pinned():
 
 @pytest.mark.parametrize("env_type", sorted(PINNED))
 def test_scenarios_are_byte_identical_to_the_recorded_ones(env_type):
-    assert tuple(scenario_digest(make_scenario(env_type, s)) for s in SEEDS) == PINNED[env_type]
+    assert tuple(scenario_digest(make_scenario(env_type, s)) for s in SEEDS) == PINNED_THICK.get(env_type,
+                                                                                                 PINNED[env_type])
+
+
+@pytest.mark.parametrize("env_type", sorted(PINNED))
+def test_zero_wall_thickness_gives_the_scenarios_of_before(env_type):
+    thin = replace(default_config(env_type), wall_thickness=0.0)
+    assert tuple(scenario_digest(make_scenario(env_type, s, thin)) for s in SEEDS) == PINNED[env_type]

@@ -33,11 +33,17 @@ def test_reproducible_and_reachable(env_type):
         assert np.all(clear > r)  # start and goal are free for the robot disc
         straight = np.hypot(sc.goal[0] - sc.start[0], sc.goal[1] - sc.start[1])
         assert straight - sc.goal_tolerance - 1e-6 <= sc.shortest_path_length < 4 * straight
-        # the string-pulled path keeps the robot disc clear of static geometry
+        # the string-pulled path keeps the robot disc clear of static geometry: every shortcut it took was
+        # checked at the robot radius; a step between neighbouring grid cells is kept unchecked (both centres
+        # are free; the step can cut a convex corner, at most down to sqrt(r^2 - (h sqrt(2) / 2)^2))
         t = np.linspace(0, 1, 20)
         seg = sc.path[:-1, None, :] + (sc.path[1:] - sc.path[:-1])[:, None, :] * t[None, :, None]
-        pts = seg.reshape(-1, 2)
-        assert static_clearance(pts[:, 0], pts[:, 1], sc.walls, sc.cylinders, sc.boxes).min() > r - 1e-3
+        h = sc.grid_resolution
+        step = np.hypot(*(sc.path[1:] - sc.path[:-1]).T)
+        bound = np.where(step <= h * np.sqrt(2) + 1e-9, np.sqrt(r * r - 0.5 * h * h), r)
+        clear = static_clearance(seg[..., 0].ravel(), seg[..., 1].ravel(), sc.walls, sc.cylinders, sc.boxes)
+        assert np.all(clear.reshape(seg.shape[:2]).min(axis=1) > bound - 1e-3)
+        assert np.count_nonzero(step > h * np.sqrt(2) + 1e-9) >= 1  # the path is string-pulled, not the grid
         assert sc.time_limit_s >= 15.0
         assert np.all(sc.peds.pref_speed >= 0.3) and np.all(sc.peds.pref_speed <= 1.5)
 
@@ -96,3 +102,42 @@ def test_corridor_flows_shuttle():
         xs.append(sc.peds.positions[flow, 0].copy())
     xs = np.array(xs)
     assert np.all(xs.max(axis=0) - xs.min(axis=0) > 4.0)  # they walk the corridor's length
+
+
+def test_walls_with_a_free_end_get_a_thickness_the_lidar_sees_end_on():
+    """A zero-width wall seen end-on is invisible to a ray-cast LiDAR (the beams either side of its tip pass
+    it); with ``wall_thickness`` a wall with a free end is a rectangle, and its end is seen."""
+    from hdlrm.sim_bridge.fast.vec_env import cast_lidar
+    from hdlrm.sim_bridge.worlds.config import world_config_from_dict
+    from hdlrm.sim_bridge.worlds.geometry import box_segments, thicken_free_walls
+
+    seg = np.array([[0.0, 0.0, 2.0, 0.0]])
+    rect = thicken_free_walls(seg, 0.1)
+    assert rect.shape == (4, 4)
+    assert {tuple(np.round(p, 9)) for p in rect.reshape(-1, 2)} == {(0.0, 0.05), (2.0, 0.05), (2.0, -0.05),
+                                                                    (0.0, -0.05)}
+    square = box_segments(np.array([[0.0, 0.0, 1.0, 1.0, 0.3]]))  # joined at both ends: unchanged
+    assert np.array_equal(thicken_free_walls(square, 0.1), square)
+    door = thicken_free_walls(np.array([[0.0, 0.0, 2.0, 0.0], [3.0, 0.0, 5.0, 0.0]]), 0.1)
+    xs = door[:, [0, 2]]
+    assert xs[xs < 2.5].max() == 2.0 and xs[xs > 2.5].min() == 3.0  # the door keeps its 1 m
+    # a wall ending on another's side: its far end is free (thickened), the wall it meets is not
+    tee = thicken_free_walls(np.array([[0.0, 0.0, 4.0, 0.0], [2.0, 0.0, 2.0, 1.0]]), 0.1)
+    assert len(tee) == 4 + 4  # both have a free end here: the long one's two tips, the stem's top
+    closed = np.concatenate([box_segments(np.array([[0.0, 0.0, 2.0, 2.0, 0.0]])), [[0.0, -2.0, 0.0, 2.0]]])
+    assert len(thicken_free_walls(closed, 0.1)) == len(closed)  # a divider from wall to wall: no free end
+    assert np.array_equal(thicken_free_walls(seg, 0.0), seg)
+
+    base = dataclasses.replace(make_scenario("dynamic", 0), cylinders=np.zeros((0, 3)))
+    pose = (2.5, 0.01, np.pi)  # 0.5 m from the tip at x = 2, facing it, 1 cm off the wall's line
+    no_peds = (np.zeros((0, 2)), np.zeros(0))
+    thin = cast_lidar(dataclasses.replace(base, walls=seg), pose, *no_peds)
+    thick = cast_lidar(dataclasses.replace(base, walls=rect), pose, *no_peds)
+    ahead = 360  # beam 360 points along the heading (angle_min = -pi)
+    assert thick[ahead] == pytest.approx(0.5, abs=1e-6)
+    # the zero-width wall: nothing straight ahead, and its nearest return is 7 cm beyond the tip, on its side
+    assert thin[ahead] == np.inf and thin.min() > 0.57
+
+    with pytest.raises(ValueError, match="wall_thickness"):
+        world_config_from_dict({"world": {"env_type": "semi", "wall_thickness": 0.7}})
+    assert load_world_config("semi").wall_thickness == 0.1

@@ -61,10 +61,10 @@ can apply; the rollouts are reused while the measured (v, omega) repeats (a robo
 holding an action at its target speed; odometry on a robot rarely repeats). None of this changes a decision:
 tests/runtime/test_shield_equivalence.py holds every output to a record written before it. Cost per cycle:
 docs/shield.md, "Cost" (bench/bench_shield.py; ``--repeats``/``--passes``/``--refine`` take each cycle's
-minimum over many runs, which leaves out the shared machine's scheduling): median 37-73 us, p99 80-136 us
-over structured, dynamic, maze and corridor at load 5-6, with a new measured velocity each cycle or not; the
-slowest cycles rank the fallback, track many segments and predict several discs at once, or escape. A single
-timed run adds the machine's noise (p99 ~150-400 us at that load). ``--velocity-noise 0.01`` is the robot's
+minimum over many runs, which leaves out the shared machine's scheduling): median 35-75 us, p99 80-125 us
+over structured, dynamic, maze and corridor at load 4-5, with a new measured velocity each cycle or not; the
+slowest cycles predict many discs (and rank the fallback), or escape. A single timed run adds the machine's
+noise (p99 ~150-290 us at that load). ``--velocity-noise 0.01`` is the robot's
 case; without it the bench's constant velocity reuses the rollouts. ShieldedPolicy.act adds ~12 us for the
 runtime's one robot (VecShield.select_one).
 """

@@ -112,7 +112,11 @@ def run(env_type: str, episodes: int, seed: int, shield: bool, policy_path: str,
 
     def spy_moving(self: SafetyShield, g: Any, rf: np.ndarray, z: np.ndarray, pose: Any, t: float) -> Any:
         out = orig_moving(self, g, rf, z, pose, t)
-        moving_masks[id(self)] = out[3]
+        if len(out) == 4:  # the shield before 2026-12-17's third speed-up returned the sector mask
+            moving_masks[id(self)] = out[3]
+        else:  # since then it builds the mask on demand
+            mask = self._mover_mask()
+            moving_masks[id(self)] = mask if mask is not None else np.zeros(len(rf), bool)
         return out
 
     SafetyShield._moving = spy_moving  # type: ignore[method-assign]

@@ -19,7 +19,7 @@ from hdlrm.runtime.contract import config_loader
 from hdlrm.runtime.contract.errors import ConfigError
 from hdlrm.runtime.contract.robot import RobotDescription, load_robot
 from hdlrm.runtime.control.estop_authority import check_release_sources
-from hdlrm.runtime.control.shield import FALLBACKS, MOVING_RULES
+from hdlrm.runtime.control.shield import FALLBACK_TIES, FALLBACKS, MOVING_RULES
 
 __all__ = ["ConfigError", "RobotDescription", "RuntimeConfig", "config_from_dict", "load_config"]
 
@@ -244,6 +244,10 @@ class ShieldConfig:
     #: largest smallest clearance along the rollout, ties by Q; fewer near-misses at walls, more collisions in
     #: flows of people) or "brake_turn" (v = 0 and the best-Q turn in place).
     fallback: str = "least_bad"
+    #: least_bad's ties (actions that stay clear equally long): "clearance" (the most static clearance over the
+    #: horizon, counted up to margin_m, then Q: fewer contacts, docs/shield.md) or "q" (the policy's best Q
+    #: alone, the rule before 2026-12-17).
+    fallback_ties: str = "clearance"
     #: Segments of fewer sectors are not tracked as people (1 = every segment; a wall seen at a grazing angle
     #: breaks into one-sector segments whose centroids slide with the robot and looked like motion).
     min_segment_sectors: int = _ranged(2, 1, 64)
@@ -448,6 +452,7 @@ class RuntimeConfig:
         check_release_sources("safety.estop_release_sources", s.estop_release_sources)
         sh = self.shield
         _choice("shield.fallback", sh.fallback, FALLBACKS)
+        _choice("shield.fallback_ties", sh.fallback_ties, FALLBACK_TIES)
         _choice("shield.moving_rule", sh.moving_rule, MOVING_RULES)
         if not 0.0 <= sh.moving_margin_scale <= 1.0:
             raise ConfigError(f"shield.moving_margin_scale must lie in [0, 1], got {sh.moving_margin_scale}")

@@ -84,6 +84,11 @@ from hdlrm.runtime.policies.base import Action
 #: What to do when no action is admissible (ShieldParams.fallback).
 FALLBACKS = ("least_bad", "max_clearance", "brake_turn")
 
+#: How the least-bad fallback breaks ties among the actions that stay clear equally long
+#: (ShieldParams.fallback_ties): ``"q"``: the policy's best Q; ``"clearance"``: the most static clearance over
+#: the horizon, counted up to ``margin_m`` (beyond the margin all are equal), then the best Q.
+FALLBACK_TIES = ("q", "clearance")
+
 #: How actions are checked against predicted moving obstacles (ShieldParams.moving_rule):
 #: ``"hold"``: the action held over ``ttc_moving_min_s`` keeps clear of the predicted discs;
 #: ``"passive"``: the action taken for one step and then a full brake keeps clear of them while the robot is
@@ -137,6 +142,7 @@ class ShieldParams:
     max_speed_mps: float = 2.5
     velocity_smoothing: float = 0.5
     fallback: str = "least_bad"
+    fallback_ties: str = "clearance"
     min_segment_sectors: int = 2
     moving_points_static: bool = True
     hold_turn: bool = True
@@ -164,6 +170,7 @@ class ShieldParams:
             ("max_speed_mps", self.max_speed_mps > self.min_speed_mps),
             ("velocity_smoothing", 0 <= self.velocity_smoothing < 1),
             ("fallback", self.fallback in FALLBACKS),
+            ("fallback_ties", self.fallback_ties in FALLBACK_TIES),
             ("min_segment_sectors", self.min_segment_sectors >= 1),
             ("confirm_cycles", self.confirm_cycles >= 1),
             ("moving_rule", self.moving_rule in MOVING_RULES),
@@ -845,7 +852,8 @@ class SafetyShield:
         ``max_clearance``: those whose rollout keeps the largest smallest clearance (within
         :data:`CLEARANCE_TIE_M` of the best); ``least_bad``: those whose rollout stays clear longest;
         ``brake_turn``: the in-place entries (v = 0; none in the table: empty, the shield brakes with
-        omega = 0)."""
+        omega = 0). With ``fallback_ties = "clearance"`` least-bad keeps, of those, the ones whose static
+        clearance over the horizon is largest up to ``margin_m``."""
         if self.p.fallback == "max_clearance":
             clear = self.min_clearance
             best_clear: np.ndarray = clear >= clear.max() - CLEARANCE_TIE_M
@@ -858,6 +866,15 @@ class SafetyShield:
         if self.p.fallback == "least_bad":
             steps = self.steps_clear
             longest: np.ndarray = steps == steps.max()
+            if self.p.fallback_ties == "clearance":
+                # every action violates, so the robot is closing in on something whatever it does; among the
+                # ones that last longest, those that keep the walls farther (inside the margin; beyond it the
+                # policy chooses) -- by Q alone the policy drove along or into the wall it was already at
+                # (docs/shield.md, "The fallback's ties")
+                self.min_clearance  # noqa: B018 -- computes _static_min_clearance
+                wall = np.where(longest, np.minimum(self._static_min_clearance, self.p.margin_m), -np.inf)
+                farthest: np.ndarray = wall >= wall.max() - CLEARANCE_TIE_M
+                return farthest
             return longest
         in_place: np.ndarray = self.actions[:, 0] == 0.0
         return in_place
@@ -1173,5 +1190,5 @@ def params_from_config(cfg: Any) -> ShieldParams:
     return ShieldParams(**{f.name: getattr(cfg, f.name) for f in fields(ShieldParams)})
 
 
-__all__ = ["OBS_TIME", "TRACK_MAX_AGE_S", "SafetyShield", "ShieldDecision", "ShieldParams", "ShieldedPolicy",
-           "VecShield", "params_from_config"]
+__all__ = ["FALLBACK_TIES", "OBS_TIME", "TRACK_MAX_AGE_S", "SafetyShield", "ShieldDecision", "ShieldParams",
+           "ShieldedPolicy", "VecShield", "params_from_config"]

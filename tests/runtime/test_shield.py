@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from hdlrm.runtime.control.shield import SafetyShield, ShieldParams
+from hdlrm.runtime.control.shield import CLEARANCE_TIE_M, SafetyShield, ShieldParams
 
 ACTIONS = [(0.0, -1.2), (0.0, 1.2)] + [(v, w) for v in (0.2, 0.4, 0.6, 0.8) for w in (-1.2, -0.6, 0.0, 0.6, 1.2)]
 N = 720
@@ -134,7 +134,8 @@ def test_odd_beam_counts_are_not_pooled() -> None:
 
 
 def test_least_bad_fallback_takes_the_action_that_stays_clear_longest() -> None:
-    sh = SafetyShield(ACTIONS, ShieldParams(margin_m=0.05, track_moving=False))  # fallback "least_bad" (default)
+    # fallback "least_bad" (the default), its ties by Q
+    sh = SafetyShield(ACTIONS, ShieldParams(margin_m=0.05, track_moving=False, fallback_ties="q"))
     ranges = wall_ahead(0.45)  # at 0.8 m/s: every action gets too close within 0.5 s, the slow ones later
     ok, _ = sh.admissible(ranges, -math.pi, INC, 0.8, 0.0)
     assert not ok.any()
@@ -144,6 +145,13 @@ def test_least_bad_fallback_takes_the_action_that_stays_clear_longest() -> None:
     assert d.fallback and sh.steps_clear[d.action] == longest
     assert q[d.action] == q[sh.steps_clear == longest].max()
     assert sh.steps_clear[index(0.8, 0.0)] < longest  # full speed at the wall is not the least bad
+    # its ties by the wall clearance (the default): among the longest, the most static clearance up to the margin
+    by_clear = SafetyShield(ACTIONS, ShieldParams(margin_m=0.05, track_moving=False))
+    d = by_clear.select(q, ranges, -math.pi, INC, 0.8, 0.0)
+    assert d.fallback and by_clear.steps_clear[d.action] == longest
+    wall = np.where(by_clear.steps_clear == longest, np.minimum(by_clear.min_clearance, 0.05), -np.inf)
+    assert wall[d.action] >= wall.max() - CLEARANCE_TIE_M
+    assert q[d.action] == q[wall >= wall.max() - CLEARANCE_TIE_M].max()
 
 
 def test_control_loop_drives_through_the_shield_and_counts_overrides(tmp_path) -> None:

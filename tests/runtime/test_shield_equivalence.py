@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 import sys
-from dataclasses import astuple
+from dataclasses import astuple, fields
 from pathlib import Path
 from types import ModuleType, SimpleNamespace
 from typing import Any
@@ -35,6 +35,15 @@ VARIANTS: list[dict[str, Any]] = [
     {"ttc_min_s": 1.0, "ttc_moving_min_s": 0.0, "bins": 240}, {"ttc_min_s": 0.0, "steps": 8},
 ]
 CLEARANCE_VARIANT = 1  # VARIANTS[1]: fallback max_clearance
+#: Keys added after the record was written, at the values it was written with (the record's defaults).
+RECORDED_AS: dict[str, Any] = {"fallback_ties": "q"}
+
+
+def recorded_params(shield: ModuleType, kw: dict[str, Any]) -> Any:
+    """``shield.ShieldParams(**kw)`` with the record's values of the keys added since (a module without them, the
+    code the record was made with, takes kw as it is)."""
+    names = {f.name for f in fields(shield.ShieldParams)}
+    return shield.ShieldParams(**{**{k: v for k, v in RECORDED_AS.items() if k in names}, **kw})
 
 # the scene: a 9 x 7 m room, an inner wall, a box, five people walking straight and turning back at the walls
 WALLS = np.array([[-4.5, -3.5, 4.5, -3.5], [4.5, -3.5, 4.5, 3.5], [4.5, 3.5, -4.5, 3.5], [-4.5, 3.5, -4.5, -3.5],
@@ -115,7 +124,7 @@ def record(shield: ModuleType) -> dict[str, np.ndarray]:
     keys = ["ok", "cand", "decision", "steps_clear", "min_clearance", "static_min_clearance"]
     out: dict[str, list[Any]] = {k: [] for k in keys}
     for kw in VARIANTS:
-        params = shield.ShieldParams(**kw)
+        params = recorded_params(shield, kw)
         selecting, checking = shield.SafetyShield(ACTIONS, params), shield.SafetyShield(ACTIONS, params)
         q_rng = np.random.default_rng(7)
         for r, pose, t, v0, w0, reset in data:

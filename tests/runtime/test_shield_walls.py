@@ -202,3 +202,24 @@ def test_escape_ignores_points_inside_the_footprint() -> None:
     q[index(0.4, 0.0)] = 1.0
     d = SafetyShield(ACTIONS, ShieldParams()).select(q, ranges, A_MIN, INC, 0.0, 0.0)
     assert d.action == index(0.4, 0.0) and not d.overridden
+
+
+def test_the_least_bad_fallback_can_break_its_ties_by_the_clearance_to_walls() -> None:
+    """At speed beside a wall, inside the margin, every action violates it at once (steps clear = 0 for all):
+    least-bad's ties by Q take the policy's favourite, which scrapes along the wall; ``fallback_ties =
+    "clearance"`` keeps those with the most static clearance over the horizon (up to the margin), then Q."""
+    wall = [(-5.0, 0.30, 20.0, 0.30)]  # 0.30 m to the left of the centre: 0.10 m of surface clearance
+    pose = (0.0, 0.0, 0.2)  # heading 11 deg towards it
+    ranges = cast(wall, pose)
+    q = np.zeros(len(ACTIONS))
+    q[index(0.8, 0.6)] = 1.0  # the policy wants to turn further into the wall
+    by_q = SafetyShield(ACTIONS, replace(ShieldParams(), escape=False, fallback_ties="q"))
+    d_q = by_q.select(q, ranges, A_MIN, INC, 0.8, 0.0, pose, 0.0)
+    assert d_q.fallback and int(by_q.steps_clear.max()) == 0  # nothing admissible, every action violates at once
+    assert d_q.action == index(0.8, 0.6)
+    by_clear = SafetyShield(ACTIONS, replace(ShieldParams(), escape=False, fallback_ties="clearance"))
+    d_c = by_clear.select(q, ranges, A_MIN, INC, 0.8, 0.0, pose, 0.0)
+    assert d_c.fallback and d_c.action != index(0.8, 0.6)
+    wall_clear = np.minimum(by_clear.min_clearance, ShieldParams().margin_m)  # no discs: all static
+    assert wall_clear[d_c.action] >= wall_clear.max() - CLEARANCE_TIE_M
+    assert wall_clear[d_c.action] > wall_clear[index(0.8, 0.6)] + 0.05

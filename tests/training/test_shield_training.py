@@ -88,7 +88,9 @@ def test_masked_argmax_and_exploration_pick_only_candidates() -> None:
     rng = np.random.default_rng(1)
     explored = np.stack([sh.act(q, cand, 1.0, rng) for _ in range(200)])
     assert cand[0, explored[:, 0]].all()  # exploration stays among the candidates too
-    assert len(set(explored[:, 0].tolist())) > 3 and len(set(explored[:, 1].tolist())) > 10  # and is random
+    # and is random: it reaches every candidate (at the wall the fallback's few), and in open space many actions
+    assert set(explored[:, 0].tolist()) == set(np.flatnonzero(cand[0]).tolist())
+    assert len(set(explored[:, 1].tolist())) > 10
     rates = sh.rates()
     assert rates["shield_overrides"] == pytest.approx(1 / 402)  # one greedy decision changed in 402
 

@@ -84,6 +84,10 @@ class ZenohRuntime:
         self.status_published = 0
         self.fatal: str | None = None
         self._opened_at = time.monotonic()  # uptime in status counts from here
+        # the watchdog thread's periodic status and close()'s last one: one at a time, and none after the last
+        # (a periodic one built just before the stop and put just after would end the stream saying "driving")
+        self._status_lock = threading.Lock()
+        self._status_closed = False
         #: MCAP flight recorder ([record] path / --record); taps on the loop, the motors and the transport
         self.recorder: Any = None
         if cfg.record.path:
@@ -104,7 +108,15 @@ class ZenohRuntime:
             o = self.cfg.odometry
             self._odom_pub.put(m.odometry_msg(wo, o.frame_id, o.child_frame_id, time.time()))
 
-    def publish_status(self) -> None:
+    def publish_status(self, last: bool = False) -> None:
+        """Publish hdlrm/status; ``last``: the shutdown's own status, after which nothing more is published."""
+        with self._status_lock:
+            if self._status_closed:
+                return
+            self._publish_status()
+            self._status_closed = last
+
+    def _publish_status(self) -> None:
         st = self.transport.stats.snapshot()
         extra = {f"{k}_decode": n for k, n in st["decode_failures"].items()}
         # rmw_zenoh style: wrong type name / type hash / missing or malformed attachment (never decoded)
@@ -269,7 +281,7 @@ class ZenohRuntime:
         try:
             self.loop.shutdown()
             if self._status_pub is not None:
-                self.publish_status()
+                self.publish_status(last=True)
         except Exception:  # noqa: BLE001 - closing anyway
             log.exception("shutdown command failed")
         try:

@@ -682,6 +682,14 @@ class SafetyShield:
             self._min_clearance = self._compute_min_clearance()
         return self._min_clearance
 
+    @property
+    def static_min_clearance(self) -> np.ndarray:
+        """(A,) :attr:`min_clearance` to the static points alone (the fallbacks' tie-breaks; when no static point
+        is within reach, the same array as min_clearance). Computed on demand, with it."""
+        if self._min_clearance is None:
+            self._min_clearance = self._compute_min_clearance()
+        return self._static_min_clearance
+
     def _compute_min_clearance(self) -> np.ndarray:
         p = self.p
         n_a, n_t = len(self.actions), p.steps
@@ -860,7 +868,7 @@ class SafetyShield:
             # among the ties, the static points decide: a disc predicted to sweep through the robot whatever
             # it does makes every action tie, and the policy's Q must not then pick the one that closes in on
             # the wall beside it (repeated each such cycle, that walked the robot into walls)
-            static = np.where(best_clear, self._static_min_clearance, -np.inf)
+            static = np.where(best_clear, self.static_min_clearance, -np.inf)
             keep: np.ndarray = static >= static.max() - CLEARANCE_TIE_M
             return keep
         if self.p.fallback == "least_bad":
@@ -871,8 +879,7 @@ class SafetyShield:
                 # ones that last longest, those that keep the walls farther (inside the margin; beyond it the
                 # policy chooses) -- by Q alone the policy drove along or into the wall it was already at
                 # (docs/shield.md, "The fallback's ties")
-                self.min_clearance  # noqa: B018 -- computes _static_min_clearance
-                wall = np.where(longest, np.minimum(self._static_min_clearance, self.p.margin_m), -np.inf)
+                wall = np.where(longest, np.minimum(self.static_min_clearance, self.p.margin_m), -np.inf)
                 farthest: np.ndarray = wall >= wall.max() - CLEARANCE_TIE_M
                 return farthest
             return longest

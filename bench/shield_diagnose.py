@@ -36,6 +36,7 @@ from hdlrm.sim_bridge.evaluation.cli import make_eval_policy, shield_params
 from hdlrm.sim_bridge.fast.guidance import SimGuidance, SimGuidanceConfig, for_model
 from hdlrm.sim_bridge.fast.vec_env import NEAR_CONTACT_M, VecNavSim, episode_seed
 from hdlrm.sim_bridge.worlds import default_config
+from hdlrm.sim_bridge.worlds.geometry import free_wall_ends
 
 
 def nearest_kind(sim: VecNavSim, i: int) -> tuple[str, float]:
@@ -68,12 +69,7 @@ def free_wall_tip(w: np.ndarray, ll: np.ndarray, t: np.ndarray, x: float, y: flo
     j = int(d.argmin())
     if t[j] not in (0.0, 1.0):
         return False
-    ex, ey = (w[j, 0], w[j, 1]) if t[j] == 0.0 else (w[j, 2], w[j, 3])
-    others = real & (np.arange(len(w)) != j)
-    o = w[others]
-    odx, ody = o[:, 2] - o[:, 0], o[:, 3] - o[:, 1]
-    tt = np.clip(((ex - o[:, 0]) * odx + (ey - o[:, 1]) * ody) / (odx * odx + ody * ody), 0.0, 1.0)
-    return not bool((np.hypot(ex - o[:, 0] - tt * odx, ey - o[:, 1] - tt * ody) < 1e-6).any())
+    return bool(free_wall_ends(w)[j, int(t[j] == 1.0)])
 
 
 def scan_clearance(ranges: np.ndarray, a_min: float, inc: float, x: float, y: float, radius: float) -> float:
@@ -112,11 +108,8 @@ def run(env_type: str, episodes: int, seed: int, shield: bool, policy_path: str,
 
     def spy_moving(self: SafetyShield, g: Any, rf: np.ndarray, z: np.ndarray, pose: Any, t: float) -> Any:
         out = orig_moving(self, g, rf, z, pose, t)
-        if len(out) == 4:  # the shield before 2026-12-17's third speed-up returned the sector mask
-            moving_masks[id(self)] = out[3]
-        else:  # since then it builds the mask on demand
-            mask = self._mover_mask()
-            moving_masks[id(self)] = mask if mask is not None else np.zeros(len(rf), bool)
+        mask = self._mover_mask()  # the movers' sectors, built on demand
+        moving_masks[id(self)] = mask if mask is not None else np.zeros(len(rf), bool)
         return out
 
     SafetyShield._moving = spy_moving  # type: ignore[method-assign]

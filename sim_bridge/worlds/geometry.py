@@ -72,6 +72,23 @@ def box_segments(boxes: np.ndarray) -> np.ndarray:
     return np.stack(segs, axis=1).reshape(-1, 4)
 
 
+def free_wall_ends(walls: np.ndarray) -> np.ndarray:
+    """(M, 4) wall segments -> (M, 2) bool: is the segment's first / second end free, i.e. on no other segment?
+    Zero-length segments (a batch's padding) have no free end and join nothing."""
+    walls = np.asarray(walls, dtype=np.float64).reshape(-1, 4)
+    m = len(walls)
+    real = np.hypot(walls[:, 2] - walls[:, 0], walls[:, 3] - walls[:, 1]) > 0.0
+    ends = np.concatenate([walls[:, :2], walls[:, 2:]])  # (2M, 2): every segment's first ends, then its second
+    d = point_segment_distance(ends[:, 0], ends[:, 1], walls)  # (2M, M)
+    d[:, ~real] = np.inf
+    own = np.concatenate([np.arange(m), np.arange(m)])
+    d[np.arange(2 * m), own] = np.inf  # a segment's own ends are on it
+    free = (d.min(axis=1, initial=np.inf) > 1e-6).reshape(2, m).T
+    free &= real[:, None]
+    out: np.ndarray = free
+    return out
+
+
 def thicken_free_walls(walls: np.ndarray, thickness: float) -> np.ndarray:
     """(M, 4) wall segments -> the same walls with every segment that has a free end (an end on no other
     segment: a free-standing wall piece, a door jamb, a maze wall's tip) replaced by the four edges of a
@@ -86,17 +103,10 @@ def thicken_free_walls(walls: np.ndarray, thickness: float) -> np.ndarray:
     walls = np.asarray(walls, dtype=np.float64).reshape(-1, 4)
     if thickness <= 0.0 or len(walls) == 0:
         return walls
-    m = len(walls)
-    ends = np.concatenate([walls[:, :2], walls[:, 2:]])  # (2M, 2): every segment's first ends, then its second
-    d = point_segment_distance(ends[:, 0], ends[:, 1], walls)  # (2M, M)
-    own = np.concatenate([np.arange(m), np.arange(m)])
-    d[np.arange(2 * m), own] = np.inf  # a segment's own ends are on it
-    free_end = d.min(axis=1) > 1e-6
-    free = free_end[:m] | free_end[m:]
-    length = np.hypot(walls[:, 2] - walls[:, 0], walls[:, 3] - walls[:, 1])
-    free &= length > 0.0
+    free = free_wall_ends(walls).any(axis=1)
     if not free.any():
         return walls
+    length = np.hypot(walls[:, 2] - walls[:, 0], walls[:, 3] - walls[:, 1])
     w = walls[free]
     u = (w[:, 2:] - w[:, :2]) / length[free, None]
     n = np.stack([-u[:, 1], u[:, 0]], axis=1) * (0.5 * thickness)

@@ -25,6 +25,11 @@ def test_sim_and_runtime_processes_complete_an_episode(tmp_path):
     subprocess.run([*sim_cmd, "--write-runtime-config", str(cfg), "--listen", ep], check=True,
                    capture_output=True, timeout=60)
     assert f'connect = ["{ep}"]' in cfg.read_text()
+    # the toy model's three actions all drive forward (no turn in place): the shield's default tie-break by wall
+    # clearance then arcs along the wall, and about one run in six of this real-time episode timed out (27.2 s,
+    # against 18.3 s in the deterministic pybullet evaluation); this test is about the two processes, so it keeps
+    # the tie-break by Q (docs/shield.md, "Limits")
+    cfg.write_text(cfg.read_text() + '\n[shield]\nfallback_ties = "q"\n')
     sim = subprocess.Popen([*sim_cmd, "--env-type", "semi", "--episodes", "1", "--listen", ep],
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     # the runtime's CAN bus finds the simulator's endpoint through python-can's own CAN_CONFIG variable

@@ -19,7 +19,7 @@ from hdlrm.runtime.contract import config_loader
 from hdlrm.runtime.contract.errors import ConfigError
 from hdlrm.runtime.contract.robot import RobotDescription, load_robot
 from hdlrm.runtime.control.estop_authority import check_release_sources
-from hdlrm.runtime.control.shield import FALLBACK_TIES, FALLBACKS, MOVING_RULES
+from hdlrm.runtime.control.shield import FALLBACK_TIES, FALLBACKS, MOVING_RULES, STATIC_RULES
 
 __all__ = ["ConfigError", "RobotDescription", "RuntimeConfig", "config_from_dict", "load_config"]
 
@@ -281,6 +281,14 @@ class ShieldConfig:
     #: it steps aside), and also whatever the tracker wrongly takes for a person (docs/shield.md, "People:
     #: passive safety and a margin for people": measured, no gain).
     moving_margin_scale: float = 1.0
+    #: How actions are checked against walls and other static points: "hold" (the action held for ttc_min_s
+    #: keeps margin_m) or "hold_or_stop" (that, or the action for one control step and then a stop through
+    #: one of the table's in-place turns keeps it, no point coming closer than stop_floor_m; docs/shield.md,
+    #: "Admitting an action the robot can still stop after").
+    static_rule: str = "hold"
+    #: m, surface clearance: "hold_or_stop" lets no static point come closer than this on its stop (inside
+    #: margin_m a point may otherwise come 1 cm closer per cycle, as in the hold check).
+    stop_floor_m: float = _ranged(0.11, 0.0, 1.0)
 
 
 @dataclass
@@ -454,6 +462,7 @@ class RuntimeConfig:
         _choice("shield.fallback", sh.fallback, FALLBACKS)
         _choice("shield.fallback_ties", sh.fallback_ties, FALLBACK_TIES)
         _choice("shield.moving_rule", sh.moving_rule, MOVING_RULES)
+        _choice("shield.static_rule", sh.static_rule, STATIC_RULES)
         if not 0.0 <= sh.moving_margin_scale <= 1.0:
             raise ConfigError(f"shield.moving_margin_scale must lie in [0, 1], got {sh.moving_margin_scale}")
         if max(sh.ttc_min_s, sh.ttc_moving_min_s) > sh.horizon_s:

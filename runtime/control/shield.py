@@ -97,6 +97,12 @@ FALLBACK_TIES = ("q", "clearance")
 #: drives (v != 0).
 MOVING_RULES = ("hold", "passive", "hold_then_passive")
 
+#: How actions are checked against the scan's static points (ShieldParams.static_rule): ``"hold"``: the action
+#: held for ``ttc_min_s`` keeps the margin; ``"hold_or_stop"``: that, or the action for one control step and
+#: then a stop through one of the table's in-place turns keeps it, never letting a point come closer than
+#: ``robot_radius_m + stop_floor_m`` (docs/shield.md, "Admitting an action the robot can still stop after").
+STATIC_RULES = ("hold", "hold_or_stop")
+
 #: m: fallback "max_clearance" treats rollouts whose smallest clearance is this close to the best one as equal
 #: (the policy's Q then picks among them): below the LiDAR's noise, so noise does not decide.
 CLEARANCE_TIE_M = 0.002
@@ -151,6 +157,8 @@ class ShieldParams:
     foreground_only: bool = False
     moving_rule: str = "hold"
     moving_margin_scale: float = 1.0
+    static_rule: str = "hold"
+    stop_floor_m: float = 0.11
 
     def __post_init__(self) -> None:
         checks = (
@@ -175,6 +183,8 @@ class ShieldParams:
             ("confirm_cycles", self.confirm_cycles >= 1),
             ("moving_rule", self.moving_rule in MOVING_RULES),
             ("moving_margin_scale", 0 <= self.moving_margin_scale <= 1),
+            ("static_rule", self.static_rule in STATIC_RULES),
+            ("stop_floor_m", 0 <= self.stop_floor_m <= 1),
         )
         for name, ok in checks:
             if not ok:
@@ -307,7 +317,21 @@ class SafetyShield:
             # would pass for one that stopped
             raise ValueError(f"shield.moving_rule = {p.moving_rule!r} needs horizon_s >= one step + a stop from "
                              f"the table's top speed: {self.dt + self._v_table_max / p.accel_max_mps2:.3g} s")
+        if p.static_rule == "hold_or_stop" and self.dt + self._v_table_max / p.accel_max_mps2 > p.horizon_s + 1e-9:
+            # the same for the stop check: a rollout still moving at the horizon's end is no stop
+            raise ValueError(f"shield.static_rule = 'hold_or_stop' needs horizon_s >= one step + a stop from the "
+                             f"table's top speed: {self.dt + self._v_table_max / p.accel_max_mps2:.3g} s")
         self.in_place = np.nonzero(self.actions[:, 0] == 0.0)[0]
+        # the stop check (static_rule "hold_or_stop"): from an action's first rollout step, v falls to zero and
+        # omega goes to an in-place turn's at the limits, for every (action, in-place turn) pair at c * B + b
+        self._turn_w = self.actions[self.in_place, 1]
+        n_b = len(self._turn_w)
+        self._stop_check = p.static_rule == "hold_or_stop" and n_b > 0
+        self._stop_target = np.zeros((2, 1, n_a * n_b))
+        self._stop_target[1, 0] = np.tile(self._turn_w, n_a)
+        t_since = self._tcol - self.t[0]  # (T, 1): 0 at the first step, which is the action's own
+        self._stop_limit = np.stack([p.accel_max_mps2 * t_since, p.alpha_max_radps2 * t_since])  # (2, T, 1)
+        self._stop_floor = p.robot_radius_m + p.stop_floor_m
         self._action_list = [(float(v), float(w)) for v, w in self.actions]
         self._geom: dict[tuple[int, float, float], _ScanLayout] = {}
         self._none_c, self._none_r = np.zeros(0, complex), np.zeros(0)
@@ -587,6 +611,8 @@ class SafetyShield:
                 ok = np.logical_or.reduce(self._viol_first_rows, axis=0)
                 np.logical_not(ok, out=ok)
                 self._static_first = (d2, viol_first)
+                if self._stop_check and not ok.all():
+                    self._stop_admissible(ok, rf, near, g)
         mviol = None
         self._last_movers = None
         if n_moving:
@@ -637,6 +663,48 @@ class SafetyShield:
         self._steps_clear = None
         self._min_clearance = None
         return (ok.copy() if ok is self._all_ok else ok), n_moving
+
+    def _stop_admissible(self, ok: np.ndarray, rf: np.ndarray, near: np.ndarray, g: _ScanLayout) -> None:
+        """static_rule "hold_or_stop": set ``ok`` (the static check's mask, written in place) for the actions it
+        rejected after which the robot can still stop. Each such action is taken for its first rollout step;
+        then v falls to zero and omega goes to one of the table's in-place turns, at the acceleration limits,
+        to the horizon's end (a stop from the table's top speed takes 0.8 s of the 1 s). The robot is a disc,
+        so once stopped it may turn in place for ever; and that turn is an entry of the table, whose own hold
+        rollout the next cycle is the rest of this one: an action admitted here leaves the next cycle an
+        admissible action unless the scan changed. Against the static points within reach, each keeps its
+        per-point reach of the hold check (margin_m, or 1 cm closer than now inside it) but never less than
+        robot_radius_m + stop_floor_m, and a point already inside that may not come closer at all: the 1 cm,
+        granted afresh every cycle, let a robot creep 2 mm a cycle into a maze wall (docs/shield.md). Tracked
+        movers' points and points inside the footprint (invalid beams) keep the hold check's reach."""
+        idx = np.flatnonzero(~ok)
+        self._ensure_rollouts()
+        n_b, n_t, n_c = len(self._turn_w), self.p.steps, len(idx)
+        n_cb = n_c * n_b
+        vw = np.repeat(self._vw[:, :, idx], n_b, axis=2)  # (2, T, C * B)
+        start = vw[:, :1, :].copy()
+        stop = np.clip(self._stop_target[:, :, :n_cb] - start, -self._stop_limit, self._stop_limit)
+        stop += start
+        vw[:, 1:, :] = stop[:, 1:, :]
+        heading = self._heading_sum @ vw[1]
+        xy = self._position_sum @ np.stack([vw[0] * np.cos(heading), vw[0] * np.sin(heading)])  # (2, T, C * B)
+        x1 = np.ones((3, n_t * n_cb))
+        x1[:2] = xy.reshape(2, -1)
+        neg = -(x1[0] ** 2 + x1[1] ** 2)
+        rows = g.rows(near)
+        r_near = rf[near]
+        keep = r_near > self.p.robot_radius_m
+        movers = self._mover_mask()
+        if movers is not None:
+            keep &= ~movers[near]
+        if keep.any():
+            reach_i = np.minimum(self._reach_static,
+                                 np.maximum(r_near - 0.01, np.minimum(self._stop_floor, r_near - 1e-6)))
+            p2 = (rows[:, 0] ** 2 + rows[:, 1] ** 2) / 4.0
+            rows[keep, 2] = (p2 - reach_i * reach_i)[keep]
+        d2 = np.minimum.reduce(rows @ x1, axis=0)
+        viol = (d2 < neg).reshape(n_t, n_c, n_b)
+        stops = ~np.logical_or.reduce(viol, axis=0)  # (C, B): this action, then this turn, stays clear
+        ok[idx[np.logical_or.reduce(stops, axis=1)]] = True
 
     def _passive_ok(self, mpos: np.ndarray, reach: np.ndarray) -> np.ndarray:
         """(A,) the actions that keep clear of the moving discs (predicted centres ``mpos`` (K, T), violation
@@ -1197,5 +1265,6 @@ def params_from_config(cfg: Any) -> ShieldParams:
     return ShieldParams(**{f.name: getattr(cfg, f.name) for f in fields(ShieldParams)})
 
 
-__all__ = ["FALLBACK_TIES", "OBS_TIME", "TRACK_MAX_AGE_S", "SafetyShield", "ShieldDecision", "ShieldParams",
+__all__ = ["FALLBACK_TIES", "OBS_TIME", "STATIC_RULES", "TRACK_MAX_AGE_S", "SafetyShield", "ShieldDecision",
+           "ShieldParams",
            "ShieldedPolicy", "VecShield", "params_from_config"]

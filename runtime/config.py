@@ -281,11 +281,12 @@ class ShieldConfig:
     #: it steps aside), and also whatever the tracker wrongly takes for a person (docs/shield.md, "People:
     #: passive safety and a margin for people": measured, no gain).
     moving_margin_scale: float = 1.0
-    #: How actions are checked against walls and other static points: "hold" (the action held for ttc_min_s
-    #: keeps margin_m) or "hold_or_stop" (that, or the action for one control step and then a stop through
-    #: one of the table's in-place turns keeps it, no point coming closer than stop_floor_m; docs/shield.md,
-    #: "Admitting an action the robot can still stop after").
-    static_rule: str = "hold"
+    #: How actions are checked against walls and other static points: "hold_or_stop" (the action held for
+    #: ttc_min_s keeps margin_m, or the action for one control step and then a stop through one of the
+    #: table's in-place turns keeps it, no point coming closer than stop_floor_m; default since 2026-12-17,
+    #: docs/shield.md, "Admitting an action the robot can still stop after") or "hold" (the first half alone,
+    #: the rule before).
+    static_rule: str = "hold_or_stop"
     #: m, surface clearance: "hold_or_stop" lets no static point come closer than this on its stop (inside
     #: margin_m a point may otherwise come 1 cm closer per cycle, as in the hold check).
     stop_floor_m: float = _ranged(0.11, 0.0, 1.0)

@@ -157,7 +157,7 @@ class ShieldParams:
     foreground_only: bool = False
     moving_rule: str = "hold"
     moving_margin_scale: float = 1.0
-    static_rule: str = "hold"
+    static_rule: str = "hold_or_stop"
     stop_floor_m: float = 0.11
 
     def __post_init__(self) -> None:
@@ -317,10 +317,6 @@ class SafetyShield:
             # would pass for one that stopped
             raise ValueError(f"shield.moving_rule = {p.moving_rule!r} needs horizon_s >= one step + a stop from "
                              f"the table's top speed: {self.dt + self._v_table_max / p.accel_max_mps2:.3g} s")
-        if p.static_rule == "hold_or_stop" and self.dt + self._v_table_max / p.accel_max_mps2 > p.horizon_s + 1e-9:
-            # the same for the stop check: a rollout still moving at the horizon's end is no stop
-            raise ValueError(f"shield.static_rule = 'hold_or_stop' needs horizon_s >= one step + a stop from the "
-                             f"table's top speed: {self.dt + self._v_table_max / p.accel_max_mps2:.3g} s")
         self.in_place = np.nonzero(self.actions[:, 0] == 0.0)[0]
         # the stop check (static_rule "hold_or_stop"): from an action's first rollout step, v falls to zero and
         # omega goes to an in-place turn's at the limits, for every (action, in-place turn) pair at c * B + b
@@ -668,14 +664,16 @@ class SafetyShield:
         """static_rule "hold_or_stop": set ``ok`` (the static check's mask, written in place) for the actions it
         rejected after which the robot can still stop. Each such action is taken for its first rollout step;
         then v falls to zero and omega goes to one of the table's in-place turns, at the acceleration limits,
-        to the horizon's end (a stop from the table's top speed takes 0.8 s of the 1 s). The robot is a disc,
+        to the horizon's end, where it must be at rest (a stop from the shipped table's top speed takes 0.8 s of
+        the 1 s after the first 0.1 s). The robot is a disc,
         so once stopped it may turn in place for ever; and that turn is an entry of the table, whose own hold
         rollout the next cycle is the rest of this one: an action admitted here leaves the next cycle an
         admissible action unless the scan changed. Against the static points within reach, each keeps its
         per-point reach of the hold check (margin_m, or 1 cm closer than now inside it) but never less than
         robot_radius_m + stop_floor_m, and a point already inside that may not come closer at all: the 1 cm,
-        granted afresh every cycle, let a robot creep 2 mm a cycle into a maze wall (docs/shield.md). Tracked
-        movers' points and points inside the footprint (invalid beams) keep the hold check's reach."""
+        granted afresh every cycle, let a robot creep 2 mm a cycle into a maze wall (docs/shield.md), and a
+        step from rest (5 mm) into a point inside the footprint (an invalid beam the loop puts at range_min).
+        Tracked movers' points keep the hold check's reach (their motion is the discs' check)."""
         idx = np.flatnonzero(~ok)
         self._ensure_rollouts()
         n_b, n_t, n_c = len(self._turn_w), self.p.steps, len(idx)
@@ -692,10 +690,8 @@ class SafetyShield:
         neg = -(x1[0] ** 2 + x1[1] ** 2)
         rows = g.rows(near)
         r_near = rf[near]
-        keep = r_near > self.p.robot_radius_m
         movers = self._mover_mask()
-        if movers is not None:
-            keep &= ~movers[near]
+        keep = ~movers[near] if movers is not None else np.ones(len(r_near), bool)
         if keep.any():
             reach_i = np.minimum(self._reach_static,
                                  np.maximum(r_near - 0.01, np.minimum(self._stop_floor, r_near - 1e-6)))
@@ -704,6 +700,9 @@ class SafetyShield:
         d2 = np.minimum.reduce(rows @ x1, axis=0)
         viol = (d2 < neg).reshape(n_t, n_c, n_b)
         stops = ~np.logical_or.reduce(viol, axis=0)  # (C, B): this action, then this turn, stays clear
+        # and has stopped by the horizon's end (always, for a table whose top speed stops within horizon_s - dt;
+        # a faster one is checked by the hold rollout alone where its stop does not fit)
+        stops &= (vw[0, -1] == 0.0).reshape(n_c, n_b)
         ok[idx[np.logical_or.reduce(stops, axis=1)]] = True
 
     def _passive_ok(self, mpos: np.ndarray, reach: np.ndarray) -> np.ndarray:

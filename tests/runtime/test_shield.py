@@ -125,7 +125,7 @@ def test_params_out_of_range_are_rejected(bad: dict) -> None:
 
 
 def test_odd_beam_counts_are_not_pooled() -> None:
-    sh = SafetyShield(ACTIONS, ShieldParams(margin_m=0.05, track_moving=False))
+    sh = SafetyShield(ACTIONS, ShieldParams(margin_m=0.05, track_moving=False, static_rule="hold"))
     n = 541
     inc = math.radians(270) / (n - 1)
     ranges = np.full(n, 0.45, dtype=np.float32)  # a tight ring: only turning in place stays clear
@@ -208,16 +208,44 @@ def reference_static(ranges: np.ndarray, v0: float, w0: float, p: ShieldParams) 
                 steps[a] = min(steps[a], s)
                 if t < p.ttc_min_s - 1e-9:
                     ok[a] = False
+    if p.static_rule == "hold_or_stop":
+        # the stop check: the action for one step, then v -> 0 and omega -> an in-place turn's at the limits, at
+        # rest by the horizon's end; each point keeps its threshold but not below the floor, and one inside the
+        # floor may not come closer at all
+        clear = r[near] - p.robot_radius_m
+        thr_stop = np.minimum(p.margin_m, np.maximum(clear - 0.01, np.minimum(p.stop_floor_m, clear - 1e-6)))
+        for a, (va, wa) in enumerate(ACTIONS):
+            if ok[a]:
+                continue
+            v1 = v0 + min(max(va - v0, -p.accel_max_mps2 * dt), p.accel_max_mps2 * dt)
+            w1 = w0 + min(max(wa - w0, -p.alpha_max_radps2 * dt), p.alpha_max_radps2 * dt)
+            for vb, wb in ACTIONS:
+                if vb != 0.0:
+                    continue
+                x = y = th = 0.0
+                fine = True
+                for s in range(p.steps):
+                    since = dt * s
+                    v = v1 + min(max(-v1, -p.accel_max_mps2 * since), p.accel_max_mps2 * since)
+                    w = w1 + min(max(wb - w1, -p.alpha_max_radps2 * since), p.alpha_max_radps2 * since)
+                    mid = th + 0.5 * w * dt
+                    th += w * dt
+                    x, y = x + v * dt * math.cos(mid), y + v * dt * math.sin(mid)
+                    if len(px) and (np.hypot(px - x, py - y) - p.robot_radius_m < thr_stop).any():
+                        fine = False
+                if fine and v == 0.0:
+                    ok[a] = True
     return ok, steps
 
 
-def test_admissible_matches_a_plain_reference_on_random_scenes() -> None:
+@pytest.mark.parametrize("rule", ["hold", "hold_or_stop"])
+def test_admissible_matches_a_plain_reference_on_random_scenes(rule: str) -> None:
     """The cycle's batched rollouts, exact culls and squared comparisons against the written-out check:
     random walls and pillars, random measured velocities (robot moving, turning, braking)."""
     rng = np.random.default_rng(7)
-    params = ShieldParams(track_moving=False)
+    params = ShieldParams(track_moving=False, static_rule=rule)
     sh = SafetyShield(ACTIONS, params)
-    checked = blocked = 0
+    checked = blocked = rescued = 0
     for _ in range(60):
         ranges = wall_ahead(rng.uniform(0.3, 2.0)) if rng.random() < 0.5 else np.full(N, np.inf, np.float32)
         for _ in range(rng.integers(0, 4)):
@@ -229,7 +257,11 @@ def test_admissible_matches_a_plain_reference_on_random_scenes() -> None:
         assert np.array_equal(sh.steps_clear, steps_ref)
         checked += 1
         blocked += int((~ok).any())
+        if rule == "hold_or_stop":
+            hold = ShieldParams(track_moving=False, static_rule="hold")
+            rescued += int((ok & ~reference_static(ranges, v0, w0, hold)[0]).sum())
     assert checked == 60 and 10 < blocked < 60  # the scenes exercise both outcomes
+    assert rule == "hold" or rescued > 20  # and the stop check admits what the hold check does not
 
 
 def test_one_point_already_too_close_does_not_relax_the_check_against_the_others() -> None:
@@ -303,7 +335,7 @@ def test_moving_margin_applies_to_tracked_people_only() -> None:
     scan: the straight 0.6 m/s pass beside the person is refused with the full margin and allowed with no
     margin to people (moving_margin_scale 0), while the turns toward the wall stay refused under both."""
     def admitted(scale: float) -> set[tuple[float, float]]:
-        sh = SafetyShield(ACTIONS, ShieldParams(moving_margin_scale=scale))
+        sh = SafetyShield(ACTIONS, ShieldParams(moving_margin_scale=scale, static_rule="hold"))
         ok = np.zeros(len(ACTIONS), bool)
         for k in range(4):
             x_robot, x_person = 0.06 * k, 2.4 - 0.1 * k

@@ -80,7 +80,8 @@ def test_inside_the_floor_no_point_may_come_closer() -> None:
 
 def test_the_stop_check_admits_a_superset_of_the_hold_check() -> None:
     rng = np.random.default_rng(0)
-    hold, stop = SafetyShield(ACTIONS, ShieldParams()), SafetyShield(ACTIONS, ShieldParams(static_rule="hold_or_stop"))
+    hold = SafetyShield(ACTIONS, ShieldParams(static_rule="hold"))
+    stop = SafetyShield(ACTIONS, ShieldParams(static_rule="hold_or_stop"))
     more = 0
     for k in range(200):
         x, y, yaw = rng.uniform(1.0, 2.6), rng.uniform(-1.0, 1.0), rng.uniform(-math.pi, math.pi)
@@ -98,9 +99,17 @@ def test_the_stop_check_is_validated() -> None:
         ShieldParams(static_rule="brake")
     with pytest.raises(ValueError, match="stop_floor_m"):
         ShieldParams(stop_floor_m=-0.1)
-    with pytest.raises(ValueError, match="horizon_s"):  # a stop from 0.8 m/s at 1 m/s^2 does not fit in 0.6 s
-        SafetyShield(ACTIONS, ShieldParams(static_rule="hold_or_stop", horizon_s=0.6, steps=6, ttc_min_s=0.5,
-                                           ttc_moving_min_s=0.5))
+    # a stop from 0.8 m/s at 1 m/s^2 does not fit in a 0.6 s horizon: a rollout still moving at its end is no
+    # stop, so the stop check admits nothing the hold check does not
+    short = dict(horizon_s=0.6, steps=6, ttc_min_s=0.5, ttc_moving_min_s=0.5)
+    scan = cast(WALL_AHEAD, (2.35, 0.0, 0.0))
+    a, _ = SafetyShield(ACTIONS, ShieldParams(static_rule="hold", **short)).admissible(scan, A_MIN, INC, 0.6, 0.0)
+    b, _ = SafetyShield(ACTIONS, ShieldParams(static_rule="hold_or_stop", **short)).admissible(scan, A_MIN, INC,
+                                                                                                0.6, 0.0)
+    assert (a == b).all() and a.sum() == 17
+    c, _ = SafetyShield(ACTIONS, ShieldParams(static_rule="hold_or_stop", ttc_min_s=0.5)).admissible(scan, A_MIN, INC,
+                                                                                                      0.6, 0.0)
+    assert c.all()  # with the 1 s horizon the same stops fit and admit every action
     cfg = RuntimeConfig()
     cfg.shield.static_rule = "brake"
     with pytest.raises(ConfigError, match="static_rule"):

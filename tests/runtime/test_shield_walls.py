@@ -101,8 +101,8 @@ def test_in_place_turns_hold_their_direction_while_nothing_else_is_allowed() -> 
     ranges = cast(wall, (0.0, 0.0, 0.0))
     left, right = index(0.0, 1.2), index(0.0, -1.2)
     chosen: dict[bool, list[int]] = {}
-    for hold in (False, True):
-        sh = SafetyShield(ACTIONS, ShieldParams(hold_turn=hold))
+    for hold in (False, True):  # (the hold check: the stop check admits one step from rest, 5 mm, as well)
+        sh = SafetyShield(ACTIONS, ShieldParams(hold_turn=hold, static_rule="hold"))
         ok, _ = sh.admissible(ranges, A_MIN, INC, 0.0, 0.0)
         assert ok.tolist() == [True, True] + [False] * (len(ACTIONS) - 2)
         out = []
@@ -115,7 +115,7 @@ def test_in_place_turns_hold_their_direction_while_nothing_else_is_allowed() -> 
     assert chosen[False] == [right, left] * 3
     assert chosen[True] == [right] * 6
     # the hold ends as soon as a moving action is allowed again
-    sh = SafetyShield(ACTIONS, ShieldParams())
+    sh = SafetyShield(ACTIONS, ShieldParams(static_rule="hold"))
     q = np.zeros(len(ACTIONS))
     q[right] = 1.0
     sh.select(q, ranges, A_MIN, INC, 0.0, 0.0)
@@ -128,7 +128,7 @@ def test_in_place_turns_hold_their_direction_while_nothing_else_is_allowed() -> 
 def test_vec_shield_holds_the_turn_per_robot() -> None:
     """ShieldedPolicy's path (VecShield.candidates with the Q-values) holds the turn like SafetyShield.select."""
     wall = [(0.37, -5.0, 0.37, 5.0)]
-    vec = VecShield(ACTIONS, ShieldParams(), n_robots=1)
+    vec = VecShield(ACTIONS, ShieldParams(static_rule="hold"), n_robots=1)
     obs = {"ranges": cast(wall, (0.0, 0.0, 0.0))[None], "angle_min": A_MIN, "angle_increment": INC,
            "pose": np.zeros((1, 3)), "velocity": np.zeros((1, 2))}
     picks = []

@@ -2,6 +2,7 @@
 
     python bench/bench_shield.py [--cycles 2000] [--env-type dynamic] [--velocity-noise 0.01]
                                  [--repeats K] [--passes P] [--refine R] [--baseline OLD_SHIELD.py]
+                                 [--set KEY=VALUE ...] [--baseline-set KEY=VALUE ...]
 
 Scans are cast with the simulator's exact LiDAR (720 beams) at the scenario start and along a straight
 drive, so the moving-obstacle tracker sees real frame-to-frame pedestrian motion. Reports the median, p99
@@ -29,12 +30,16 @@ times, so that the tail's minimum is the cycle's own cost and not a co-running j
 
 ``--baseline FILE`` loads another version of runtime/control/shield.py (e.g. ``git show
 070701a:runtime/control/shield.py > /tmp/shield_before.py``) and times it interleaved with the current one,
-cycle by cycle and repeat by repeat, on the same scans (the load hits both alike); decisions must be equal.
+cycle by cycle and repeat by repeat, on the same scans (the load hits both alike). ``--set`` and
+``--baseline-set`` give either version ShieldParams values (``--baseline-set`` alone: the current code with
+them as the baseline, e.g. ``--baseline-set static_rule=hold``); each version's decisions must equal its own
+one-call-per-cycle run.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.util
 import sys
 import time
@@ -77,6 +82,19 @@ def load_shield_class(path: str) -> Any:
     return mod.SafetyShield, mod.ShieldParams
 
 
+def overrides(items: list[str], params_cls: Any) -> dict[str, Any]:
+    """KEY=VALUE strings as ShieldParams keyword arguments, each parsed as its field's default's type."""
+    defaults = {f.name: f.default for f in dataclasses.fields(params_cls)}
+    out: dict[str, Any] = {}
+    for item in items:
+        key, _, value = item.partition("=")
+        if key not in defaults:
+            raise SystemExit(f"bench_shield: no shield parameter {key!r}")
+        kind = type(defaults[key])
+        out[key] = value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
+    return out
+
+
 def decision_key(d: Any) -> tuple[int, bool, bool, int, int]:
     return (d.action, d.overridden, d.fallback, d.n_admissible, d.n_moving)
 
@@ -85,8 +103,8 @@ class Timed:
     """One shield version under the bench: per cycle the single-call time, the minimum wall and CPU time over
     all runs of it, and what the cycle did."""
 
-    def __init__(self, cls: Any, params_cls: Any, n: int):
-        self.make = lambda: cls(ACTIONS, params_cls())
+    def __init__(self, cls: Any, params_cls: Any, n: int, overrides: dict[str, Any] | None = None):
+        self.make = lambda: cls(ACTIONS, params_cls(**(overrides or {})))
         self.sh = self.make()
         self.first = np.zeros(n)  # us: the first run of each cycle (one call, as without --repeats)
         self.wall = np.full(n, np.inf)  # us: the minimum over all runs
@@ -182,6 +200,10 @@ def main() -> None:
                     help="one more pass in which the slowest 5 %% of cycles run this many times")
     ap.add_argument("--baseline", default=None,
                     help="another version of runtime/control/shield.py, timed interleaved with this one")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a ShieldParams value for this version (repeatable), e.g. static_rule=hold")
+    ap.add_argument("--baseline-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="the same for the baseline; without --baseline the baseline is this version with them")
     a = ap.parse_args()
     if a.repeats < 1 or a.passes < 1 or a.refine < 0:
         raise SystemExit("bench_shield: --repeats and --passes must be >= 1, --refine >= 0")
@@ -189,13 +211,16 @@ def main() -> None:
     noise = rng.uniform(-a.velocity_noise, a.velocity_noise, (a.cycles, 2))
     data = scans(a.env_type, a.cycles)
     n, k_rep, n_pass = len(data), a.repeats, a.passes
-    versions = {"current": Timed(SafetyShield, ShieldParams, n)}
-    if a.baseline:
-        versions = {"baseline": Timed(*load_shield_class(a.baseline), n), **versions}
-    ref = SafetyShield(ACTIONS, ShieldParams()) if k_rep * n_pass > 1 or a.refine or a.baseline else None
+    versions = {"current": Timed(SafetyShield, ShieldParams, n, overrides(a.set, ShieldParams))}
+    if a.baseline or a.baseline_set:
+        base_cls = load_shield_class(a.baseline) if a.baseline else (SafetyShield, ShieldParams)
+        versions = {"baseline": Timed(*base_cls, n, overrides(a.baseline_set, base_cls[1])), **versions}
+    # each version's decisions against its own one-call-per-cycle run (the repeats must not change them)
+    checked = k_rep * n_pass > 1 or a.refine or len(versions) > 1
+    refs = {name: tm.make() for name, tm in versions.items()} if checked else {}
     q = np.linspace(0, 1, len(ACTIONS))
     inc = 2 * np.pi / 720
-    ref_decisions = []
+    ref_decisions: dict[str, list[tuple[int, bool, bool, int, int]]] = {name: [] for name in refs}
 
     def one_pass(reps: np.ndarray) -> None:
         """The whole sequence on fresh shields (the same states as any pass), cycle i run reps[i] times."""
@@ -213,10 +238,11 @@ def main() -> None:
             for rep in range(int(reps[i])):  # the versions interleaved, run by run
                 for tm in versions.values():
                     tm.run(i, rep > 0, q, r, inc, v0, w0, pose, t)
-            if ref is not None and len(ref_decisions) == i:
-                if t == 0.0:
-                    ref.reset()
-                ref_decisions.append(decision_key(ref.select(q, r, -np.pi, inc, v0, w0, pose, t)))
+            for name, ref in refs.items():
+                if len(ref_decisions[name]) == i:
+                    if t == 0.0:
+                        ref.reset()
+                    ref_decisions[name].append(decision_key(ref.select(q, r, -np.pi, inc, v0, w0, pose, t)))
 
     for _ in range(n_pass):
         one_pass(np.full(n, k_rep))
@@ -227,15 +253,15 @@ def main() -> None:
         one_pass(np.where(slowest, a.refine, 1))
     for name, tm in versions.items():
         us = tm.first
-        label = f" [{name}]" if a.baseline else ""
+        label = f" [{name}]" if len(versions) > 1 else ""
         print(f"shield cycle ({a.env_type}, {n} scans of 720 beams, {len(ACTIONS)} actions, "
               f"{ShieldParams().steps} steps, velocity noise {a.velocity_noise:g}){label}: median {np.median(us):.1f} "
               f"us, p99 {np.percentile(us, 99):.1f} us, max {us.max():.1f} us; moving obstacles tracked per cycle: "
               f"{tm.n_moving.sum() / n:.1f}")
-        if ref is not None and tm.decisions != ref_decisions:
-            bad = next(i for i, (x, y) in enumerate(zip(tm.decisions, ref_decisions, strict=True)) if x != y)
+        if name in refs and tm.decisions != ref_decisions[name]:
+            bad = next(i for i, (x, y) in enumerate(zip(tm.decisions, ref_decisions[name], strict=True)) if x != y)
             raise SystemExit(f"bench_shield: [{name}] cycle {bad} decided {tm.decisions[bad]}, one call per cycle "
-                             f"{ref_decisions[bad]}")
+                             f"{ref_decisions[name][bad]}")
     if k_rep * n_pass == 1 and not a.refine:
         return
     runs = f"{k_rep} repeats x {n_pass} passes" if n_pass > 1 else f"{k_rep} repeats"
@@ -247,7 +273,7 @@ def main() -> None:
               f"{pct(tm.cpu)}; fallback {tm.fallback.mean():.1%} of cycles, escape {tm.escape.mean():.1%}, "
               f"candidate segments {tm.n_segments.mean():.1f} per cycle")
         breakdown(tm, best)
-    if a.baseline:
+    if len(versions) > 1:
         ratio = versions["current"].wall / versions["baseline"].wall
         print(f"current / baseline per cycle (min of {runs}): median {np.median(ratio):.2f}, "
               f"p1 {np.percentile(ratio, 1):.2f}, p99 {np.percentile(ratio, 99):.2f}")

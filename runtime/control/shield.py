@@ -323,10 +323,23 @@ class SafetyShield:
         self._turn_w = self.actions[self.in_place, 1]
         n_b = len(self._turn_w)
         self._stop_check = p.static_rule == "hold_or_stop" and n_b > 0
-        self._stop_target = np.zeros((2, 1, n_a * n_b))
-        self._stop_target[1, 0] = np.tile(self._turn_w, n_a)
-        t_since = self._tcol - self.t[0]  # (T, 1): 0 at the first step, which is the action's own
-        self._stop_limit = np.stack([p.accel_max_mps2 * t_since, p.alpha_max_radps2 * t_since])  # (2, T, 1)
+        # laid out (2, T, A, B): the targets (v 0, omega the turn's) and the limits since the first step, in full
+        self._stop_target = np.zeros((2, n_t, n_a, n_b))
+        self._stop_target[1] = self._turn_w
+        t_since = self.t - self.t[0]  # (T,): 0 at the first step, which is the action's own
+        self._stop_limit = np.empty((2, n_t, n_a, n_b))
+        self._stop_limit[0] = (p.accel_max_mps2 * t_since)[:, None, None]
+        self._stop_limit[1] = (p.alpha_max_radps2 * t_since)[:, None, None]
+        self._stop_neg_limit = -self._stop_limit
+        self._stop_buf = np.empty((2, n_t, n_a, n_b))
+        self._stop_cs = np.empty((2, n_t, n_a * n_b))
+        self._stop_x1 = np.ones((3, n_t, n_a, n_b))  # rows 0, 1 written per velocity, row 2 stays 1
+        self._stop_xy = self._stop_x1[:2].reshape(2, n_t, n_a * n_b)  # the same memory
+        self._stop_neg_flat = np.empty(n_t * n_a * n_b)
+        self._stop_neg = self._stop_neg_flat.reshape(n_t, n_a, n_b)
+        self._stop_at_rest = np.zeros((n_a, n_b), bool)
+        self._stop_cull = math.inf
+        self._stop_vw: tuple[float, float] | None = None  # the velocity the stop buffers hold
         self._stop_floor = p.robot_radius_m + p.stop_floor_m
         self._action_list = [(float(v), float(w)) for v, w in self.actions]
         self._geom: dict[tuple[int, float, float], _ScanLayout] = {}
@@ -588,6 +601,7 @@ class SafetyShield:
                 else:
                     last -= np.where(reach_i > 0, reach_i * reach_i, -1.0)
         ks = self._k_static
+        stop_pending: np.ndarray | None = None  # the static mask, when the stop check runs after the discs'
         self._last_near = near if any_near else None
         self._static_first = None  # the check's per-step nearest values, when it ran on points
         if any_near and ks:
@@ -608,7 +622,10 @@ class SafetyShield:
                 np.logical_not(ok, out=ok)
                 self._static_first = (d2, viol_first)
                 if self._stop_check and not ok.all():
-                    self._stop_admissible(ok, rf, near, g)
+                    if p.moving_rule == "hold":  # after the discs: only the actions they leave need the stop
+                        stop_pending = ok
+                    else:  # the passive rules look at which actions are statically admissible
+                        self._stop_admissible(ok, ~(ok | self._viol_first_rows[0]), rf, near, g)
         mviol = None
         self._last_movers = None
         if n_moving:
@@ -654,15 +671,25 @@ class SafetyShield:
                                else self._all_ok)
                     passive = p.moving_rule == "passive" or not np.count_nonzero(ok & hold_ok & self._drives)
                     ok = ok & (self._passive_ok(mpos, reach_k) if passive else hold_ok)
+        if stop_pending is not None:
+            # the stop's first step is the hold rollout's, and the stop's reach is never below the hold check's:
+            # an action whose hold rollout violates at the first step cannot be admitted (in a cycle that falls
+            # back, usually none is left)
+            cand = ~(stop_pending | self._viol_first_rows[0])
+            if mviol is not None and self._k_moving:
+                cand &= ~np.logical_or.reduce(mviol[: self._k_moving], axis=0)
+            if cand.any():
+                self._stop_admissible(ok, cand, rf, near, g)
         self._last_mviol = mviol
         self._last_rf, self._last_geom = rf, g
         self._steps_clear = None
         self._min_clearance = None
         return (ok.copy() if ok is self._all_ok else ok), n_moving
 
-    def _stop_admissible(self, ok: np.ndarray, rf: np.ndarray, near: np.ndarray, g: _ScanLayout) -> None:
-        """static_rule "hold_or_stop": set ``ok`` (the static check's mask, written in place) for the actions it
-        rejected after which the robot can still stop. Each such action is taken for its first rollout step;
+    def _stop_admissible(self, ok: np.ndarray, cand: np.ndarray, rf: np.ndarray, near: np.ndarray,
+                         g: _ScanLayout) -> None:
+        """static_rule "hold_or_stop": set ``ok`` (written in place) for the actions of ``cand`` (ones the static
+        check rejected) after which the robot can still stop. Each such action is taken for its first rollout step;
         then v falls to zero and omega goes to one of the table's in-place turns, at the acceleration limits,
         to the horizon's end, where it must be at rest (a stop from the shipped table's top speed takes 0.8 s of
         the 1 s after the first 0.1 s). The robot is a disc,
@@ -674,36 +701,55 @@ class SafetyShield:
         granted afresh every cycle, let a robot creep 2 mm a cycle into a maze wall (docs/shield.md), and a
         step from rest (5 mm) into a point inside the footprint (an invalid beam the loop puts at range_min).
         Tracked movers' points keep the hold check's reach (their motion is the discs' check)."""
-        idx = np.flatnonzero(~ok)
+        idx = np.flatnonzero(cand)
         self._ensure_rollouts()
-        n_b, n_t, n_c = len(self._turn_w), self.p.steps, len(idx)
-        n_cb = n_c * n_b
-        vw = np.repeat(self._vw[:, :, idx], n_b, axis=2)  # (2, T, C * B)
-        start = vw[:, :1, :].copy()
-        stop = np.clip(self._stop_target[:, :, :n_cb] - start, -self._stop_limit, self._stop_limit)
-        stop += start
-        vw[:, 1:, :] = stop[:, 1:, :]
-        heading = self._heading_sum @ vw[1]
-        xy = self._position_sum @ np.stack([vw[0] * np.cos(heading), vw[0] * np.sin(heading)])  # (2, T, C * B)
-        x1 = np.ones((3, n_t * n_cb))
-        x1[:2] = xy.reshape(2, -1)
-        neg = -(x1[0] ** 2 + x1[1] ** 2)
-        rows = g.rows(near)
-        r_near = rf[near]
-        movers = self._mover_mask()
-        keep = ~movers[near] if movers is not None else np.ones(len(r_near), bool)
-        if keep.any():
-            reach_i = np.minimum(self._reach_static,
-                                 np.maximum(r_near - 0.01, np.minimum(self._stop_floor, r_near - 1e-6)))
-            p2 = (rows[:, 0] ** 2 + rows[:, 1] ** 2) / 4.0
-            rows[keep, 2] = (p2 - reach_i * reach_i)[keep]
-        d2 = np.minimum.reduce(rows @ x1, axis=0)
-        viol = (d2 < neg).reshape(n_t, n_c, n_b)
-        stops = ~np.logical_or.reduce(viol, axis=0)  # (C, B): this action, then this turn, stays clear
-        # and has stopped by the horizon's end (always, for a table whose top speed stops within horizon_s - dt;
-        # a faster one is checked by the hold rollout alone where its stop does not fit)
-        stops &= (vw[0, -1] == 0.0).reshape(n_c, n_b)
+        if self._stop_vw != self._rollout_vw:
+            self._stop_rollouts()
+            self._stop_vw = self._rollout_vw
+        n_t, n_c, n_b = self.p.steps, len(idx), len(self._turn_w)
+        x1 = self._stop_x1.take(idx, axis=2).reshape(3, -1)  # (3, T * C * B), step-major like the hold rollouts
+        neg = self._stop_neg.take(idx, axis=1).reshape(-1)  # (take: a fifth of fancy indexing's cost here)
+        # only points within the farthest stop point + reach_s can violate (a point's reach is at most reach_s)
+        sel = np.flatnonzero(near & (rf < self._stop_cull))
+        if len(sel):
+            rows = g.point_cols.take(sel, axis=1).T.copy()  # (P, 3), as g.rows
+            r = rf.take(sel)
+            reach = np.minimum(np.maximum(r - 0.01, np.minimum(r - 1e-6, self._stop_floor)), self._reach_static)
+            last = np.multiply(r, r)  # |p|^2 as the hold check's column has it
+            last -= reach * reach
+            movers = self._mover_mask()
+            rows[:, 2] = last if movers is None else np.where(movers.take(sel), rows[:, 2], last)
+            d2 = np.minimum.reduce(rows @ x1, axis=0)
+            viol = np.less(d2, neg).reshape(n_t, n_c, n_b)
+            stops = np.logical_or.reduce(viol, axis=0)  # (C, B): this action, then this turn, violates
+            np.logical_not(stops, out=stops)
+            stops &= self._stop_at_rest[idx]
+        else:  # nothing within the stops' reach
+            stops = self._stop_at_rest[idx]
         ok[idx[np.logical_or.reduce(stops, axis=1)]] = True
+
+    def _stop_rollouts(self) -> None:
+        """The stop check's rollouts of every (action, in-place turn) pair from the buffers' measured velocity:
+        points [x, y, 1] into _stop_x1 (3, T, A, B), -|X|^2 into _stop_neg (T, A, B), whether the stop is at
+        rest at the horizon's end (A, B), and the cull distance (the farthest point + reach_s)."""
+        vw1 = self._vw[:, :1, :, None]  # (2, 1, A, 1): the hold rollout's first step
+        vw = np.subtract(self._stop_target, vw1, out=self._stop_buf)  # (2, T, A, B)
+        np.minimum(vw, self._stop_limit, out=vw)
+        np.maximum(vw, self._stop_neg_limit, out=vw)
+        vw += vw1
+        n_t = self.p.steps
+        w = vw[1].reshape(n_t, -1)
+        heading = self._heading_sum @ w  # (T, A * B)
+        cs = self._stop_cs  # (2, T, A * B)
+        np.cos(heading, out=cs[0])
+        np.sin(heading, out=cs[1])
+        cs *= vw[0].reshape(n_t, -1)
+        np.matmul(self._position_sum, cs, out=self._stop_xy)
+        xx = np.multiply(self._stop_xy, self._stop_xy)
+        neg = np.add(xx[0], xx[1], out=self._stop_neg_flat.reshape(n_t, -1))
+        self._stop_cull = (math.sqrt(float(neg.max())) + self._reach_static) * (1 + 1e-9) + 1e-9
+        np.negative(neg, out=neg)
+        np.equal(vw[0, -1], 0.0, out=self._stop_at_rest)
 
     def _passive_ok(self, mpos: np.ndarray, reach: np.ndarray) -> np.ndarray:
         """(A,) the actions that keep clear of the moving discs (predicted centres ``mpos`` (K, T), violation

@@ -159,6 +159,7 @@ class ShieldParams:
     moving_margin_scale: float = 1.0
     static_rule: str = "hold_or_stop"
     stop_floor_m: float = 0.11
+    fallback_walls_first: bool = False
 
     def __post_init__(self) -> None:
         checks = (
@@ -348,6 +349,7 @@ class SafetyShield:
         self._no_rows = np.zeros((0, 3))
         self._n_actions = n_a
         self._all_ok = np.ones(n_a, bool)  # copied, never handed out
+        self._static_ok = self._all_ok  # the last cycle's actions admissible against the static points
         # the last cycle's static sectors within reach (None: none that can violate), their point rows, the
         # squared violation distance and the moving discs' (T, A) violations: the on-demand fallback ranking
         self._last_near: np.ndarray | None = None
@@ -602,6 +604,7 @@ class SafetyShield:
                     last -= np.where(reach_i > 0, reach_i * reach_i, -1.0)
         ks = self._k_static
         stop_pending: np.ndarray | None = None  # the static mask, when the stop check runs after the discs'
+        self._static_ok = ok  # the actions admissible against the static points (fallback_walls_first)
         self._last_near = near if any_near else None
         self._static_first = None  # the check's per-step nearest values, when it ran on points
         if any_near and ks:
@@ -621,6 +624,7 @@ class SafetyShield:
                 ok = np.logical_or.reduce(self._viol_first_rows, axis=0)
                 np.logical_not(ok, out=ok)
                 self._static_first = (d2, viol_first)
+                self._static_ok = ok
                 if self._stop_check and not ok.all():
                     if p.moving_rule == "hold":  # after the discs: only the actions they leave need the stop
                         stop_pending = ok
@@ -986,6 +990,12 @@ class SafetyShield:
             return keep
         if self.p.fallback == "least_bad":
             steps = self.steps_clear
+            static_ok = self._walls_ok() if self.p.fallback_walls_first else self._static_ok
+            if self.p.fallback_walls_first and static_ok.any() and not static_ok.all():
+                # people can still step aside, walls cannot: while some action keeps clear of the static points,
+                # the longest clear is taken among those (fleeing a predicted person drove a robot into a maze
+                # wall at 0.8 m/s, docs/shield.md)
+                steps = np.where(static_ok, steps, -1)
             longest: np.ndarray = steps == steps.max()
             if self.p.fallback_ties == "clearance":
                 # every action violates, so the robot is closing in on something whatever it does; among the
@@ -998,6 +1008,21 @@ class SafetyShield:
             return longest
         in_place: np.ndarray = self.actions[:, 0] == 0.0
         return in_place
+
+    def _walls_ok(self) -> np.ndarray:
+        """(A,) the actions the hold check admits against the last cycle's static points that are not tracked
+        movers' (walls and whatever stands still): the static mask itself when no mover was tracked."""
+        movers = self._mover_mask()
+        if movers is None or self._last_near is None or self._last_geom is None or not self._k_static:
+            return self._static_ok
+        pts = self._last_geom.rows(self._last_near & ~movers)
+        if not len(pts):
+            return self._all_ok
+        self._ensure_rollouts()
+        d2 = np.minimum.reduce(pts @ self._xy1_static, axis=0)
+        viol = np.less(d2, self._neg_norm2_static).reshape(self._k_static, self._n_actions)
+        ok: np.ndarray = ~np.logical_or.reduce(viol, axis=0)
+        return ok
 
     def escape(self, ok: np.ndarray) -> np.ndarray:
         """The admissible actions narrowed, while the robot is inside ``margin_m`` of a scan point outside its

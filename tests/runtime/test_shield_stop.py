@@ -114,3 +114,37 @@ def test_the_stop_check_is_validated() -> None:
     cfg.shield.static_rule = "brake"
     with pytest.raises(ConfigError, match="static_rule"):
         cfg.validate()
+
+
+def test_the_fallback_can_keep_to_the_actions_clear_of_walls() -> None:
+    """With ``fallback_walls_first``, a cycle in which a person predicted to sweep through the robot leaves no
+    admissible action takes its least-bad action among those that the hold check admits against the walls
+    alone, whenever there are any. Without it, least-bad fled a person at 0.8 m/s into a maze wall (seed 0,
+    scenario 1000097). Random scenes: a wall ahead, one person walking at the robot; the walls-only mask is a
+    second shield's, on the wall's scan alone (robot at rest in the odometry frame; the scan moves)."""
+    from .test_shield import INC as INC_F, wall_ahead, disc_ranges  # robot at the origin facing +x, 720 beams
+
+    rng = np.random.default_rng(3)
+    walls_only = SafetyShield(ACTIONS, ShieldParams(track_moving=False, static_rule="hold"))
+    falls = {False: 0, True: 0}
+    outside = {False: 0, True: 0}
+    for _ in range(200):
+        d_wall = rng.uniform(0.55, 1.4)
+        px, py = rng.uniform(-1.4, 1.4), rng.uniform(-1.2, 1.2)  # ahead, beside or behind
+        speed = rng.uniform(0.8, 1.5)
+        vx, vy = -px * speed / math.hypot(px, py), -py * speed / math.hypot(px, py)
+        v0, w0 = rng.uniform(0.2, 0.8), rng.uniform(-0.6, 0.6)
+        wall = wall_ahead(d_wall)
+        ok_walls, _ = walls_only.admissible(wall, -math.pi, INC_F, v0, w0)
+        for first in (False, True):
+            sh = SafetyShield(ACTIONS, ShieldParams(fallback_walls_first=first, static_rule="hold"))
+            for k in range(4):  # the tracker confirms the person after two cycles of motion
+                scan = np.minimum(wall, disc_ranges(px + vx * 0.1 * (k - 3), py + vy * 0.1 * (k - 3), 0.25))
+                ok, moving = sh.admissible(scan, -math.pi, INC_F, v0, w0, (0.0, 0.0, 0.0), 0.1 * k)
+            if ok.any() or not moving or not ok_walls.any():
+                continue
+            falls[first] += 1
+            outside[first] += int((sh.fallback_candidates() & ~ok_walls).any())
+    assert falls[True] >= 50 and falls[True] == falls[False]  # measured: 208 of 400 scenes fall back, and in 19
+    # of them the fallback without the option takes an action the walls rule out
+    assert outside[True] == 0 and outside[False] > 0

@@ -145,6 +145,7 @@ def test_the_fallback_can_keep_to_the_actions_clear_of_walls() -> None:
                 continue
             falls[first] += 1
             outside[first] += int((sh.fallback_candidates() & ~ok_walls).any())
-    assert falls[True] >= 50 and falls[True] == falls[False]  # measured: 208 of 400 scenes fall back, and in 19
-    # of them the fallback without the option takes an action the walls rule out
+    # measured: 103 of the 200 scenes fall back, and in 8 of them the fallback without the option takes an
+    # action that the walls rule out
+    assert falls[True] >= 50 and falls[True] == falls[False]
     assert outside[True] == 0 and outside[False] > 0

@@ -12,6 +12,7 @@ import pytest
 from hdlrm.runtime.config import ConfigError, RuntimeConfig
 from hdlrm.runtime.control.shield import SafetyShield, ShieldParams
 
+from .test_shield import disc_ranges, wall_ahead  # robot at the origin facing +x, 720 beams from -pi
 from .test_shield_walls import A_MIN, ACTIONS, INC, cast
 
 WALL_AHEAD = [(3.0, -5.0, 3.0, 5.0)]  # a wall across the way, 3 m ahead of a robot at the origin facing +x
@@ -122,8 +123,6 @@ def test_the_fallback_can_keep_to_the_actions_clear_of_walls() -> None:
     alone, whenever there are any. Without it, least-bad fled a person at 0.8 m/s into a maze wall (seed 0,
     scenario 1000097). Random scenes: a wall ahead, one person walking at the robot; the walls-only mask is a
     second shield's, on the wall's scan alone (robot at rest in the odometry frame; the scan moves)."""
-    from .test_shield import INC as INC_F, wall_ahead, disc_ranges  # robot at the origin facing +x, 720 beams
-
     rng = np.random.default_rng(3)
     walls_only = SafetyShield(ACTIONS, ShieldParams(track_moving=False, static_rule="hold"))
     falls = {False: 0, True: 0}
@@ -135,12 +134,12 @@ def test_the_fallback_can_keep_to_the_actions_clear_of_walls() -> None:
         vx, vy = -px * speed / math.hypot(px, py), -py * speed / math.hypot(px, py)
         v0, w0 = rng.uniform(0.2, 0.8), rng.uniform(-0.6, 0.6)
         wall = wall_ahead(d_wall)
-        ok_walls, _ = walls_only.admissible(wall, -math.pi, INC_F, v0, w0)
+        ok_walls, _ = walls_only.admissible(wall, -math.pi, INC, v0, w0)
         for first in (False, True):
             sh = SafetyShield(ACTIONS, ShieldParams(fallback_walls_first=first, static_rule="hold"))
             for k in range(4):  # the tracker confirms the person after two cycles of motion
                 scan = np.minimum(wall, disc_ranges(px + vx * 0.1 * (k - 3), py + vy * 0.1 * (k - 3), 0.25))
-                ok, moving = sh.admissible(scan, -math.pi, INC_F, v0, w0, (0.0, 0.0, 0.0), 0.1 * k)
+                ok, moving = sh.admissible(scan, -math.pi, INC, v0, w0, (0.0, 0.0, 0.0), 0.1 * k)
             if ok.any() or not moving or not ok_walls.any():
                 continue
             falls[first] += 1

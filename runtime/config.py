@@ -290,9 +290,10 @@ class ShieldConfig:
     #: m, surface clearance: "hold_or_stop" lets no static point come closer than this on its stop (inside
     #: margin_m a point may otherwise come 1 cm closer per cycle, as in the hold check).
     stop_floor_m: float = _ranged(0.11, 0.0, 1.0)
-    #: least_bad: while some action keeps clear of the static points (walls), the longest clear is taken among
-    #: those; people can still step aside, walls cannot (docs/shield.md, "The fallback among walls").
-    fallback_walls_first: bool = False
+    #: least_bad: while some action keeps clear of the static points that are not tracked people (walls), the
+    #: longest clear is taken among those; people can still step aside, walls cannot (default since
+    #: 2026-12-17, rule 18; false: among all actions, the rule before; docs/shield.md, "The fallback among walls").
+    fallback_walls_first: bool = True
 
 
 @dataclass

@@ -159,7 +159,7 @@ class ShieldParams:
     moving_margin_scale: float = 1.0
     static_rule: str = "hold_or_stop"
     stop_floor_m: float = 0.11
-    fallback_walls_first: bool = False
+    fallback_walls_first: bool = True
 
     def __post_init__(self) -> None:
         checks = (

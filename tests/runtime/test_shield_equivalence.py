@@ -36,7 +36,7 @@ VARIANTS: list[dict[str, Any]] = [
 ]
 CLEARANCE_VARIANT = 1  # VARIANTS[1]: fallback max_clearance
 #: Keys added after the record was written, at the values it was written with (the record's defaults).
-RECORDED_AS: dict[str, Any] = {"fallback_ties": "q", "static_rule": "hold"}
+RECORDED_AS: dict[str, Any] = {"fallback_ties": "q", "static_rule": "hold", "fallback_walls_first": False}
 
 
 def recorded_params(shield: ModuleType, kw: dict[str, Any]) -> Any:

@@ -527,15 +527,20 @@ class SafetyShield:
         np.maximum(vw, self._neg_limit, out=vw)
         np.minimum(vw, self._limit, out=vw)
         np.add(vw, vw0, out=vw)
-        heading = self._heading_sum @ self._w_steps  # (T, A)
-        cs = self._cos_sin
-        np.cos(heading, out=self._cos)
-        np.sin(heading, out=self._sin)
-        np.multiply(cs, self._v_steps, out=cs)
-        np.matmul(self._position_sum, cs, out=self._xy)
+        self._positions(self._v_steps, self._w_steps, self._cos_sin, self._xy)
         np.multiply(self._xy1_xy, self._xy1_xy, out=self._xx)
         neg = np.add(self._xx_x, self._xx_y, out=self._neg_norm2)
         np.negative(neg, out=neg)
+
+    def _positions(self, v: np.ndarray, w: np.ndarray, cs: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Unicycle positions (2, T, N) relative to the robot from per-step speeds ``v`` and yaw rates ``w``
+        (T, N): midpoint headings and positions as prefix sums over the steps (matrix products); ``cs``
+        (2, T, N) is the (cos, sin) buffer, ``out`` where the positions go (a new array if None)."""
+        heading = self._heading_sum @ w
+        np.cos(heading, out=cs[0])
+        np.sin(heading, out=cs[1])
+        np.multiply(cs, v, out=cs)
+        return np.matmul(self._position_sum, cs, out=out)
 
     def admissible(self, ranges: np.ndarray, angle_min: float, angle_increment: float, v0: float, w0: float,
                    pose: tuple[float, float, float] = (0.0, 0.0, 0.0), t: float = 0.0) -> tuple[np.ndarray, int]:
@@ -742,13 +747,7 @@ class SafetyShield:
         np.maximum(vw, self._stop_neg_limit, out=vw)
         vw += vw1
         n_t = self.p.steps
-        w = vw[1].reshape(n_t, -1)
-        heading = self._heading_sum @ w  # (T, A * B)
-        cs = self._stop_cs  # (2, T, A * B)
-        np.cos(heading, out=cs[0])
-        np.sin(heading, out=cs[1])
-        cs *= vw[0].reshape(n_t, -1)
-        np.matmul(self._position_sum, cs, out=self._stop_xy)
+        self._positions(vw[0].reshape(n_t, -1), vw[1].reshape(n_t, -1), self._stop_cs, self._stop_xy)
         xx = np.multiply(self._stop_xy, self._stop_xy)
         neg = np.add(xx[0], xx[1], out=self._stop_neg_flat.reshape(n_t, -1))
         self._stop_cull = (math.sqrt(float(neg.max())) + self._reach_static) * (1 + 1e-9) + 1e-9
@@ -765,12 +764,7 @@ class SafetyShield:
         vwb = np.abs(vw1) - self._brake_drop  # (2, T, A)
         np.maximum(vwb, 0.0, out=vwb)
         vwb *= np.sign(vw1)
-        heading = self._heading_sum @ vwb[1]
-        cs = np.empty_like(vwb)
-        np.cos(heading, out=cs[0])
-        np.sin(heading, out=cs[1])
-        cs *= vwb[0]
-        xy = self._position_sum @ cs  # (2, T, A)
+        xy = self._positions(vwb[0], vwb[1], np.empty_like(vwb))  # (2, T, A)
         dm = np.abs((xy[0] + 1j * xy[1]) - mpos[:, :, None])
         dm -= reach[:, None, None]
         viol = np.minimum.reduce(dm, axis=0) < 0.0  # (T, A)

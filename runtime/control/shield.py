@@ -701,11 +701,11 @@ class SafetyShield:
         check rejected) after which the robot can still stop. Each such action is taken for its first rollout step;
         then v falls to zero and omega goes to one of the table's in-place turns, at the acceleration limits,
         to the horizon's end, where it must be at rest (a stop from the shipped table's top speed takes 0.8 s of
-        the 1 s after the first 0.1 s). The robot is a disc,
-        so once stopped it may turn in place for ever; and that turn is an entry of the table, whose own hold
-        rollout the next cycle is the rest of this one: an action admitted here leaves the next cycle an
-        admissible action unless the scan changed. Against the static points within reach, each keeps its
-        per-point reach of the hold check (margin_m, or 1 cm closer than now inside it) but never less than
+        the 1 s after the first 0.1 s). The robot is a disc, so once stopped it may turn in place for ever; and
+        that turn is an entry of the table, whose own hold rollout the next cycle is the rest of this one: an
+        action admitted here leaves the next cycle an admissible action unless the scan changed. Against the
+        static points within reach, each keeps its per-point reach of the hold check (margin_m, or 1 cm closer
+        than now inside it) but never less than
         robot_radius_m + stop_floor_m, and a point already inside that may not come closer at all: the 1 cm,
         granted afresh every cycle, let a robot creep 2 mm a cycle into a maze wall (docs/shield.md), and a
         step from rest (5 mm) into a point inside the footprint (an invalid beam the loop puts at range_min).
@@ -984,12 +984,13 @@ class SafetyShield:
             return keep
         if self.p.fallback == "least_bad":
             steps = self.steps_clear
-            static_ok = self._walls_ok() if self.p.fallback_walls_first else self._static_ok
-            if self.p.fallback_walls_first and static_ok.any() and not static_ok.all():
-                # people can still step aside, walls cannot: while some action keeps clear of the static points,
-                # the longest clear is taken among those (fleeing a predicted person drove a robot into a maze
-                # wall at 0.8 m/s, docs/shield.md)
-                steps = np.where(static_ok, steps, -1)
+            if self.p.fallback_walls_first:
+                # people can still step aside, walls cannot: while some action keeps clear of the walls, the
+                # longest clear is taken among those (fleeing a predicted person drove a robot into a maze wall
+                # at 0.8 m/s, docs/shield.md "The fallback among walls")
+                walls = self._walls_ok()
+                if walls.any() and not walls.all():
+                    steps = np.where(walls, steps, -1)
             longest: np.ndarray = steps == steps.max()
             if self.p.fallback_ties == "clearance":
                 # every action violates, so the robot is closing in on something whatever it does; among the
@@ -1005,7 +1006,8 @@ class SafetyShield:
 
     def _walls_ok(self) -> np.ndarray:
         """(A,) the actions the hold check admits against the last cycle's static points that are not tracked
-        movers' (walls and whatever stands still): the static mask itself when no mover was tracked."""
+        movers' (walls and whatever stands still); with no mover tracked, the static mask itself (then a cycle
+        with nothing admissible has no action clear of the walls either)."""
         movers = self._mover_mask()
         if movers is None or self._last_near is None or self._last_geom is None or not self._k_static:
             return self._static_ok
@@ -1330,5 +1332,4 @@ def params_from_config(cfg: Any) -> ShieldParams:
 
 
 __all__ = ["FALLBACK_TIES", "OBS_TIME", "STATIC_RULES", "TRACK_MAX_AGE_S", "SafetyShield", "ShieldDecision",
-           "ShieldParams",
-           "ShieldedPolicy", "VecShield", "params_from_config"]
+           "ShieldParams", "ShieldedPolicy", "VecShield", "params_from_config"]

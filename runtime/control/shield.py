@@ -705,11 +705,11 @@ class SafetyShield:
         that turn is an entry of the table, whose own hold rollout the next cycle is the rest of this one: an
         action admitted here leaves the next cycle an admissible action unless the scan changed. Against the
         static points within reach, each keeps its per-point reach of the hold check (margin_m, or 1 cm closer
-        than now inside it) but never less than
-        robot_radius_m + stop_floor_m, and a point already inside that may not come closer at all: the 1 cm,
-        granted afresh every cycle, let a robot creep 2 mm a cycle into a maze wall (docs/shield.md), and a
-        step from rest (5 mm) into a point inside the footprint (an invalid beam the loop puts at range_min).
-        Tracked movers' points keep the hold check's reach (their motion is the discs' check)."""
+        than now inside it) but never less than robot_radius_m + stop_floor_m, and a point already inside that
+        may not come closer at all: the 1 cm, granted afresh every cycle, let a robot creep 2 mm a cycle into a
+        maze wall (docs/shield.md), and a step from rest (5 mm) into a point inside the footprint (an invalid
+        beam the loop puts at range_min). Tracked movers' points keep the hold check's reach (their motion is
+        the discs' check)."""
         idx = np.flatnonzero(cand)
         self._ensure_rollouts()
         if self._stop_vw != self._rollout_vw:

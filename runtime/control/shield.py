@@ -829,6 +829,28 @@ class SafetyShield:
             np.minimum(clear, np.minimum.reduce(np.minimum.reduce(dm, axis=0), axis=0), out=clear)
         return clear
 
+    def _static_clearance_of(self, idx: np.ndarray) -> np.ndarray:
+        """(len(idx),) :attr:`static_min_clearance` of the actions ``idx`` alone: the same points and the same
+        arithmetic on those actions' rollout columns only (the least-bad tie-break reads no other)."""
+        if self._min_clearance is not None:
+            return self._static_min_clearance[idx]
+        g = self._last_geom
+        if self._last_near is None or g is None:
+            return np.full(len(idx), np.inf)
+        self._ensure_rollouts()
+        n_t = self.p.steps
+        x1 = self._xy1.reshape(3, n_t, self._n_actions).take(idx, axis=2).reshape(3, -1)
+        neg = self._neg_norm2.reshape(n_t, self._n_actions).take(idx, axis=1).reshape(-1)
+        rf = self._last_rf[self._last_near]
+        rows = np.empty((len(rf), 3))
+        np.multiply(rf[:, None], g.neg2_unit[self._last_near], out=rows[:, :2])
+        np.multiply(rf, rf, out=rows[:, 2])
+        d2 = np.minimum.reduce(rows @ x1, axis=0)
+        d2 -= neg
+        np.maximum(d2, 0.0, out=d2)
+        clear: np.ndarray = np.sqrt(d2.reshape(n_t, len(idx)).min(axis=0)) - self.p.robot_radius_m
+        return clear
+
     def _horizon_discs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """The last cycle's discs that can come within margin_m over the horizon, by the whole-horizon bound: a
         disc that moves |vel| H while the robot moves at most max(|v0|, table max) H (None: none can). Looser
@@ -996,8 +1018,13 @@ class SafetyShield:
                 # every action violates, so the robot is closing in on something whatever it does; among the
                 # ones that last longest, those that keep the walls farther (inside the margin; beyond it the
                 # policy chooses) -- by Q alone the policy drove along or into the wall it was already at
-                # (docs/shield.md, "The fallback's ties")
-                wall = np.where(longest, np.minimum(self.static_min_clearance, self.p.margin_m), -np.inf)
+                # (docs/shield.md, "The fallback's ties"). Only the tied actions' clearances are computed (one
+                # action alone is no tie), and only to the static points: the rest is never read.
+                tied = np.flatnonzero(longest)
+                if len(tied) < 2:
+                    return longest
+                wall = np.full(self._n_actions, -np.inf)
+                wall[tied] = np.minimum(self._static_clearance_of(tied), self.p.margin_m)
                 farthest: np.ndarray = wall >= wall.max() - CLEARANCE_TIE_M
                 return farthest
             return longest

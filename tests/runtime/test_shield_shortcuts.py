@@ -113,3 +113,24 @@ def test_the_numpy_nearest_search_decides_as_recorded(monkeypatch: pytest.Monkey
     got = EQ.record(shield)
     for key in ("ok", "cand", "decision", "steps_clear"):
         assert np.array_equal(got[key], golden[key]), key
+
+
+def test_the_tied_actions_static_clearance_equals_the_whole_tables() -> None:
+    """The least-bad tie-break computes the static clearance of the tied actions alone: the same values as
+    static_min_clearance over the whole table, on every scene with points near, for several subsets."""
+    sh = SafetyShield(EQ.ACTIONS)
+    rng = np.random.default_rng(5)
+    used = 0
+    for r, pose, t, v0, w0, reset in SCENES:
+        if reset:
+            sh.reset()
+        sh.admissible(r, -math.pi, 2 * math.pi / r.size, v0, w0, pose, t)
+        if sh._last_near is None:
+            continue
+        used += 1
+        subsets = [np.arange(len(EQ.ACTIONS)), np.sort(rng.choice(len(EQ.ACTIONS), 3, replace=False))]
+        parts = [sh._static_clearance_of(idx) for idx in subsets]  # before the whole table is cached
+        whole = sh.static_min_clearance.copy()
+        for idx, part in zip(subsets, parts, strict=True):
+            np.testing.assert_allclose(part, whole[idx], rtol=0, atol=1e-12)
+    assert used >= 10

@@ -833,7 +833,8 @@ class SafetyShield:
         """(len(idx),) :attr:`static_min_clearance` of the actions ``idx`` alone: the same points and the same
         arithmetic on those actions' rollout columns only (the least-bad tie-break reads no other)."""
         if self._min_clearance is not None:
-            return self._static_min_clearance[idx]
+            cached: np.ndarray = self._static_min_clearance[idx]
+            return cached
         g = self._last_geom
         if self._last_near is None or g is None:
             return np.full(len(idx), np.inf)

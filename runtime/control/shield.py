@@ -114,6 +114,11 @@ _FLOAT64 = np.dtype(np.float64)
 #: the tracker searches each centroid's nearest previous one with numpy from this many (current x previous) pairs
 _MATCH_PAIRS_NUMPY = 30
 
+#: the tracker takes at most this many candidate segments a cycle, the nearest ones: its matching is quadratic in
+#: their number (a scan of 8192 beams cut into two-beam segments took ~0.7 s a cycle); a crowd in 180 sectors
+#: rarely has a third of that
+MAX_TRACKED_SEGMENTS = 64
+
 #: m^2: |X - p|^2 - reach^2 values this close to zero are recomputed in the product of the admissibility check's
 #: shape before they rank the fallback (SafetyShield._static_violations); rounding differences between products of
 #: different shapes are ~1e-14 here
@@ -220,6 +225,8 @@ class SafetyShield:
         self.actions = np.asarray(actions, dtype=np.float64).reshape(-1, 2)
         if len(self.actions) == 0:
             raise ValueError("shield: the action table is empty")
+        if not np.isfinite(self.actions).all():  # a nan target would be commanded as it is
+            raise ValueError("shield: the action table has a non-finite (v, omega) entry")
         p = self.p
         n_a, n_t = len(self.actions), p.steps
         self.dt = p.horizon_s / p.steps
@@ -390,6 +397,10 @@ class SafetyShield:
         key = (n, float(angle_min), float(inc))
         g = self._geom.get(key)
         if g is None:
+            # checked once per layout (only a valid one is cached): a nan angle puts every point nowhere (never
+            # near, free space) and a zero increment puts them all in one direction
+            if not (math.isfinite(key[1]) and math.isfinite(key[2])) or key[2] == 0.0:
+                raise ValueError(f"shield: scan angles unusable (angle_min {key[1]}, angle_increment {key[2]})")
             g = _ScanLayout(n, self.p.bins, angle_min, inc)
             self._geom[key] = g
             if len(self._geom) > 8:
@@ -434,12 +445,14 @@ class SafetyShield:
             ends = bounds[1:] - 1
             keep &= (rf[starts - 1] > rf[starts]) & (rf[(ends + 1) % n] > rf[ends])
         cand = keep.nonzero()[0]
+        if len(cand) > MAX_TRACKED_SEGMENTS:  # a scan of many small segments: the nearest ones (bounded work)
+            cand = cand[np.sort(np.argpartition(np.abs(cz[cand]), MAX_TRACKED_SEGMENTS - 1)[:MAX_TRACKED_SEGMENTS])]
         kz = cz[cand]
         rot = complex(math.cos(pose[2]), math.sin(pose[2]))
         cur_a = kz * rot + complex(pose[0], pose[1])  # centroids in the odometry frame
         cur = cur_a.tolist()
         prev, dt = self._prev_c, t - self._prev_t
-        if not prev or not cur or dt <= 1e-3 or dt > TRACK_MAX_AGE_S:  # nothing recent to match: new tracks
+        if not prev or not cur or not 1e-3 < dt <= TRACK_MAX_AGE_S:  # nothing recent to match (or a nan t): new tracks
             self._prev_c, self._prev_ca, self._prev_v, self._prev_t = cur, cur_a, [0j] * len(cur), t
             self._prev_k = [0] * len(cur)
             return self._none_c, self._none_c, self._none_r
@@ -546,7 +559,12 @@ class SafetyShield:
                    pose: tuple[float, float, float] = (0.0, 0.0, 0.0), t: float = 0.0) -> tuple[np.ndarray, int]:
         """(admissible mask (A,), number of moving obstacles). ranges: metres, +inf = no return, robot frame."""
         p = self.p
-        r = np.asarray(ranges)
+        r = raw = np.asarray(ranges)
+        if r.ndim != 1 or not r.size or r.dtype.kind not in "fiub":
+            raise ValueError(f"shield: ranges of shape {r.shape} and dtype {r.dtype}, need (beams,) real numbers")
+        if not (math.isfinite(v0) and math.isfinite(w0) and math.isfinite(pose[0]) and math.isfinite(pose[1])
+                and math.isfinite(pose[2])):  # a nan velocity makes every rollout nan: nothing would violate
+            raise ValueError(f"shield: non-finite measured velocity ({v0}, {w0}) or pose {tuple(pose)}")
         g = self._geometry(r.size, angle_min, angle_increment)
         k = g.pool
         if k == 4:  # the shipped LiDAR (720 beams into 180 sectors): the tree below, written out
@@ -560,12 +578,26 @@ class SafetyShield:
         # +inf (no return) -> far but finite (no inf * 0 = nan below); float64 whatever the scan's dtype; into the
         # layout's buffer, whose views (neighbour differences, the point rows) are made once
         rf = np.minimum(r, self._no_return_0d, out=g.rf, dtype=np.float64)
-        near = rf < self._reach_0d
         # the nearest sector decides, without a pass over the sectors each, whether anything is near, whether a
-        # point is inside its reach (below), whether escape can apply, and the cull; nan (a nan range) is never
-        # taken for "nothing there": every test below on it falls through to the general path
+        # point is inside its reach (below), whether escape can apply, and the cull
         rf_min = float(np.minimum.reduce(rf))
+        if not rf_min > -math.inf or (k > 1 and 0.0 <= rf_min <= 0.01):  # a nan or -inf beam, or one at 0-1 cm
+            rf = self._valid_ranges(raw, g)
+            rf_min = float(np.minimum.reduce(rf))
         self._rf_min = rf_min
+        # what a rollout can reach: self.reach, from the table's top speed (+ 5 cm); a measured speed e above it
+        # decays at the acceleration limit (|v_k| <= max(|v0| - a t_k, top speed)), which adds at most
+        # e^2 / 2a (e H - a H^2 / 2 if it lasts the horizon): beyond the 5 cm (e > 0.32 m/s at 1 m/s^2) the
+        # points that far are kept too, or the cull would drop points a rollout drives into
+        reach, reach_0d = self.reach, self._reach_0d
+        excess = abs(v0) - self._v_table_max
+        if excess > 0.0:
+            a_h = p.accel_max_mps2 * p.horizon_s
+            extra = excess * excess / (2 * p.accel_max_mps2) if excess <= a_h else (excess - 0.5 * a_h) * p.horizon_s
+            if extra > 0.05:
+                reach = (self.reach - 0.05 + extra) * (1 + 1e-9) + 1e-9
+                reach_0d = np.array(reach)
+        near = rf < reach_0d
         n_moving = 0
         mz = mvel = mrad = self._none_c
         self._mover_segments = self._mover_mask_cache = None
@@ -583,7 +615,7 @@ class SafetyShield:
         self._v0w0 = (v0, w0)
         ok = self._all_ok  # (shared, never written: replaced by a new array where anything is ruled out)
         reach_s = self._reach_static
-        any_near = rf_min < self.reach if near_is_reach and rf_min == rf_min else bool(near.any())
+        any_near = rf_min < reach if near_is_reach else bool(near.any())
         if any_near:
             # (3, sectors): [-2 px, -2 py, |p|^2 - reach_i^2] of every sector's point, a column each (three
             # contiguous rows to write; the check gathers its points' columns into the (P, 3) rows it multiplies)
@@ -616,7 +648,7 @@ class SafetyShield:
             # for the admissibility check only points the first ks steps can come close to matter: the robot
             # travels at most max(|v0|, table max) * t there, so farther points cannot violate (exact cull)
             cull = (max(abs(v0), self._v_table_max) * self._t_static + reach_s) * (1 + 1e-9) + 1e-9
-            if cull >= self.reach:
+            if cull >= reach:
                 pts = g.rows(near)
             elif rf_min >= cull:  # nothing that close
                 pts = self._no_rows
@@ -694,6 +726,27 @@ class SafetyShield:
         self._steps_clear = None
         self._min_clearance = None
         return (ok.copy() if ok is self._all_ok else ok), n_moving
+
+    def _valid_ranges(self, raw: np.ndarray, g: _ScanLayout) -> np.ndarray:
+        """The pooled ranges of a scan with nan or -inf beams or, pooled, beams at 0-1 cm, into the layout's buffer.
+
+        A nan or -inf beam is left out of its sector's minimum (a plain minimum made the whole sector nan, which no
+        test takes for a point: the sector's other beams were lost; inf * 0 made nan points); so is a beam at
+        0-1 cm while its sector has another: the check grants every point 1 cm (reach_i = range - 0.01), so such a
+        point restricts nothing, and as the sector's minimum it hid a wall in the same sector (an invalid beam the
+        runtime puts at range_min = 0). A sector with no beam left reads as the smallest of those, or range 0 (an
+        obstacle at the sensor, as policy_ranges makes an invalid beam; -inf: closer than the sensor measures,
+        REP 117). A finite negative range stays what it always was here: the point at |r| on the opposite side
+        (a ray parameter t < 0, as a caster gives one from inside an obstacle)."""
+        x = np.asarray(raw, dtype=np.float64)
+        x = np.where(x > -np.inf, x, np.nan)
+        if g.pool > 1:
+            blocks = x.reshape(-1, g.pool)
+            pooled = np.fmin.reduce(np.where((blocks >= 0.0) & (blocks <= 0.01), np.nan, blocks), axis=1)
+            x = np.where(np.isnan(pooled), np.fmin.reduce(blocks, axis=1), pooled)
+        np.nan_to_num(x, copy=False, nan=0.0)
+        rf: np.ndarray = np.minimum(x, self._no_return_0d, out=g.rf)
+        return rf
 
     def _stop_admissible(self, ok: np.ndarray, cand: np.ndarray, rf: np.ndarray, near: np.ndarray,
                          g: _ScanLayout) -> None:
@@ -965,6 +1018,8 @@ class SafetyShield:
         """Best-Q admissible action for one robot; q (A,) the policy's Q-values."""
         if type(q) is not np.ndarray or q.dtype is not _FLOAT64 or q.ndim != 1:  # (a 1-D float64 array as is)
             q = np.asarray(q, dtype=np.float64).reshape(-1)
+        if len(q) != self._n_actions:
+            raise ValueError(f"shield: {len(q)} Q-values for a table of {self._n_actions} actions")
         ok, n_moving = self.admissible(ranges, angle_min, angle_increment, v0, w0, pose, t)
         best = int(q.argmax())
         n_ok = int(np.count_nonzero(ok))
@@ -1232,8 +1287,12 @@ class VecShield:
             sh.reset()
         x, y, yaw = pose[0].tolist()
         v0, w0 = vel[0].tolist()
-        d = sh.select(q, np.asarray(obs["ranges"])[0], float(obs["angle_min"]), float(obs["angle_increment"]),
-                      v0, w0, (x, y, yaw), t)
+        ranges = np.asarray(obs["ranges"])
+        if ranges.ndim == 2 and len(ranges) == 1:
+            ranges = ranges[0]
+        elif ranges.ndim != 1:  # ([0] of a 1-D scan was its first beam: a one-beam scan)
+            raise ValueError(f"VecShield.select_one: ranges of shape {ranges.shape} for one robot")
+        d = sh.select(q, ranges, float(obs["angle_min"]), float(obs["angle_increment"]), v0, w0, (x, y, yaw), t)
         self.n_moving[0] = d.n_moving
         return d
 

@@ -738,12 +738,13 @@ class SafetyShield:
         obstacle at the sensor, as policy_ranges makes an invalid beam; -inf: closer than the sensor measures,
         REP 117). A finite negative range stays what it always was here: the point at |r| on the opposite side
         (a ray parameter t < 0, as a caster gives one from inside an obstacle)."""
-        x = np.asarray(raw, dtype=np.float64)
-        x = np.where(x > -np.inf, x, np.nan)
+        beams = np.asarray(raw, dtype=np.float64)
+        x: np.ndarray = np.where(beams > -np.inf, beams, np.nan)
         if g.pool > 1:
             blocks = x.reshape(-1, g.pool)
             pooled = np.fmin.reduce(np.where((blocks >= 0.0) & (blocks <= 0.01), np.nan, blocks), axis=1)
-            x = np.where(np.isnan(pooled), np.fmin.reduce(blocks, axis=1), pooled)
+            smallest: np.ndarray = np.fmin.reduce(blocks, axis=1)
+            x = np.where(np.isnan(pooled), smallest, pooled)
         np.nan_to_num(x, copy=False, nan=0.0)
         rf: np.ndarray = np.minimum(x, self._no_return_0d, out=g.rf)
         return rf

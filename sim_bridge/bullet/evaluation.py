@@ -26,7 +26,7 @@ import can
 import numpy as np
 
 from hdlrm.runtime.config import RuntimeConfig
-from hdlrm.runtime.contract.errors import SimError
+from hdlrm.runtime.contract.errors import ConfigError, SimError
 from hdlrm.runtime.contract.observation import (
     ScanBinner,
     ScanHistory,
@@ -159,7 +159,8 @@ def evaluate_loop(policy_spec: str, env_type: str, episodes: int, seed: int = 0,
     runtime's guidance ("map" / "online", docs/guidance.md) when asked for."""
     _check_env_type(env_type)
     if world_config is not None:
-        raise SimError("--backend loop runs the world types' own configs (no --humans/--awareness/--ped-model)")
+        # a request this backend cannot honour is bad input (exit 2), not a simulator failure
+        raise ConfigError("--backend loop runs the world types' own configs (no --humans/--awareness/--ped-model)")
     cfg = RuntimeConfig()
     cfg.shield.enabled = shield is not None
     records, _ = run_loop_episodes(policy_spec, env_type, episodes, seed, base_config=cfg, record_dir=record_dir,

@@ -25,7 +25,7 @@ from hdlrm.runtime.registry import SIM_BACKENDS, load
 from hdlrm.sim_bridge.fast.guidance import GUIDANCE_MODES, SimGuidance, SimGuidanceConfig, for_model
 from hdlrm.sim_bridge.fast.vec_env import VecNavSim, episode_seed
 from hdlrm.sim_bridge.task.metrics import EpisodeRecord, format_table, min_ped_distance, summarise
-from hdlrm.sim_bridge.worlds import ENV_TYPES, Scenario, WorldConfig, default_config
+from hdlrm.sim_bridge.worlds import ENV_TYPES, EVAL_SEED_OFFSET, Scenario, WorldConfig, default_config
 
 #: A trace: scenario seed -> {"scenario": Scenario, "xy": (T, 2) robot path, "peds": per-step (P, 2) positions}
 Traces = dict[int, dict[str, Any]]
@@ -195,6 +195,7 @@ def plot_trajectories(path: Path, traces_by_policy: dict[str, Traces], title: st
     if title:
         fig.suptitle(title)
     fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)  # as --json does: a new folder is made, not an error
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -246,14 +247,41 @@ def make_eval_policy(spec: str, env_type: str, shield: bool = False) -> Policy:
     return policy
 
 
+#: The largest ``--seed``: the simulators keep scenario seeds (1e6 + S + k, k also counting the episodes a
+#: vectorised simulator starts past the last one it needs) in int64 arrays; 2**62 leaves that headroom.
+MAX_EVAL_SEED = 2**62
+
+
+def argument_error(args: argparse.Namespace) -> str | None:
+    """What is wrong with the command line before anything runs (one line), or None.
+
+    Checked up front so that a bad value fails in a second with exit 2, not as a traceback after the whole
+    evaluation: a negative ``--seed`` would evaluate training scenarios (seeds below EVAL_SEED_OFFSET), one
+    above MAX_EVAL_SEED overflows the int64 scenario seeds; output paths that cannot be written are refused."""
+    if args.episodes < 1:
+        return "--episodes must be >= 1"
+    if args.n_envs < 1:
+        return "--n-envs must be >= 1"
+    if args.seed < 0:
+        return f"--seed must be >= 0 (evaluation scenarios are {EVAL_SEED_OFFSET:_} + S + k; below are training's)"
+    if args.seed > MAX_EVAL_SEED:
+        return f"--seed must be <= 2**62 = {MAX_EVAL_SEED} (scenario seeds are int64)"
+    if args.record is not None and args.backend != "loop":
+        return "--record needs --backend loop (the runtime path that makes the messages)"
+    if args.record is not None and args.record.exists() and not args.record.is_dir():
+        return f"--record {args.record} is a file, not a directory"
+    for flag, path in (("--json", args.json), ("--plot", args.plot)):
+        if path is not None and str(path) != "-" and Path(path).is_dir():
+            return f"{flag} {path} is a directory, not a file"
+    return None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     configure_logging(args, default="warning")
-    if args.episodes < 1:
-        print("hdlrm-eval: --episodes must be >= 1", file=sys.stderr)
-        return 2
-    if args.record is not None and args.backend != "loop":
-        print("hdlrm-eval: --record needs --backend loop (the runtime path that makes the messages)", file=sys.stderr)
+    bad = argument_error(args)
+    if bad is not None:
+        print(f"hdlrm-eval: {bad}", file=sys.stderr)
         return EXIT_BAD_INPUT
     types = list(ENV_TYPES) if args.env_type == "all" else [args.env_type]
     try:

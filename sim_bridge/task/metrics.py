@@ -141,13 +141,17 @@ def format_table(rows: list[dict[str, Any]], extra: Mapping[str, Mapping[str, fl
     def f(x: float | None, fmt: str) -> str:
         return "-" if x is None else format(x, fmt)
 
-    head = (f"{'policy':<14} {'env':<11} {'eps':>5} {'SR%':>6} {'PE':>5} {'CR%':>6} {'EC(J)':>7} "
+    # the policy and env columns widen to their longest entry: a label carries its overrides ("policy+shield
+    # n=20 aw=0.5") and crowd env names are 15 characters, and truncating either made rows indistinguishable
+    pw = max([14, *(len(str(r["policy"])) for r in rows)])
+    ew = max([11, *(len(str(r["env_type"])) for r in rows)])
+    head = (f"{'policy':<{pw}} {'env':<{ew}} {'eps':>5} {'SR%':>6} {'PE':>5} {'CR%':>6} {'EC(J)':>7} "
             f"{'coll%':>6} {'tout%':>6} {'SPL':>5} {'T(s)':>6}")
     if extra:
         head += f" {'minPed':>6}"
     lines = [head, "-" * len(head)]
     for r in rows:
-        line = (f"{r['policy'][:14]:<14} {r['env_type']:<11} {r['episodes']:>5} {100 * r['success_rate']:>6.1f} "
+        line = (f"{r['policy']:<{pw}} {r['env_type']:<{ew}} {r['episodes']:>5} {100 * r['success_rate']:>6.1f} "
                 f"{f(r['path_efficiency'], '.3f'):>5} {100 * r['collision_rate_frames']:>6.2f} "
                 f"{f(r['energy_j'], '.1f'):>7} {100 * r['collision_rate_episodes']:>6.1f} "
                 f"{100 * r['timeout_rate']:>6.1f} {r['spl']:>5.3f} {f(r['time_to_goal_s'], '.1f'):>6}")

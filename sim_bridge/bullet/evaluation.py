@@ -141,28 +141,33 @@ def _check_env_type(env_type: str) -> None:
 
 def evaluate_pybullet(policy_spec: str, env_type: str, episodes: int, seed: int = 0, *,
                       shield: ShieldParams | None = None, world_config: WorldConfig | None = None,
-                      guidance: str = "none") -> list[EpisodeRecord]:
+                      guidance: str = "none", lookahead_m: float | None = None) -> list[EpisodeRecord]:
     """Entry point ``hdlrm.sim_backends:eval.pybullet`` (``hdlrm-eval --backend pybullet``); ``guidance``
-    none / map / online as for the fast backend."""
+    none / map / online and ``lookahead_m`` (sub-goal distance, None = the default) as for the fast backend."""
     _check_env_type(env_type)
     if guidance not in GUIDANCE_MODES:
         raise SimError(f"unknown guidance '{guidance}' (choose from {', '.join(GUIDANCE_MODES)})")
+    gcfg = None if lookahead_m is None else SimGuidanceConfig(lookahead_m=lookahead_m)
     return run_pybullet(policy_spec, env_type, episodes, seed, shield=shield, world_config=world_config,
-                        guidance=guidance)
+                        guidance=guidance, guidance_cfg=gcfg)
 
 
 def evaluate_loop(policy_spec: str, env_type: str, episodes: int, seed: int = 0, *,
                   shield: ShieldParams | None = None, world_config: WorldConfig | None = None,
-                  record_dir: str | None = None, guidance: str = "none") -> list[EpisodeRecord]:
+                  record_dir: str | None = None, guidance: str = "none",
+                  lookahead_m: float | None = None) -> list[EpisodeRecord]:
     """Entry point ``hdlrm.sim_backends:eval.loop`` (``hdlrm-eval --backend loop``): the runtime loop, with its
     [shield] on exactly when ``shield`` is given (its parameters are then the runtime config's), and the
-    runtime's guidance ("map" / "online", docs/guidance.md) when asked for."""
+    runtime's guidance ("map" / "online", docs/guidance.md) when asked for, its [guidance] lookahead_m set to
+    ``lookahead_m`` when given."""
     _check_env_type(env_type)
     if world_config is not None:
         # a request this backend cannot honour is bad input (exit 2), not a simulator failure
         raise ConfigError("--backend loop runs the world types' own configs (no --humans/--awareness/--ped-model)")
     cfg = RuntimeConfig()
     cfg.shield.enabled = shield is not None
+    if lookahead_m is not None:
+        cfg.guidance.lookahead_m = float(lookahead_m)
     records, _ = run_loop_episodes(policy_spec, env_type, episodes, seed, base_config=cfg, record_dir=record_dir,
                                    guidance=guidance)
     return records

@@ -331,7 +331,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             else:
                 try:
                     recs = run_backend(args.policy, t, args.episodes, args.seed, args.backend,
-                                       **({} if args.guidance == "none" else {"guidance": args.guidance}),
+                                       **({} if args.guidance == "none" else {"guidance": args.guidance,
+                                                                               "lookahead_m": args.lookahead}),
                                        **({} if args.record is None else {"record_dir": str(args.record)}),
                                        **({} if shield is None else {"shield": shield}),
                                        **({} if world_cfgs[t] is None else {"world_config": world_cfgs[t]}))

@@ -79,3 +79,20 @@ def test_table_shows_long_labels_and_crowd_env_names_whole() -> None:
     assert lines[3].startswith("policy+shield n=20 aw=1.0 semi                3")
     assert len({line.index("eps") if i == 0 else None for i, line in enumerate(lines)} - {None}) == 1
     assert lines[0].index("SR%") + 3 == lines[2].index("50.0") + 4 == lines[3].index("50.0") + 4
+
+
+@pytest.mark.parametrize("backend", ["pybullet", "loop"])
+def test_lookahead_reaches_the_pybullet_and_loop_backends(backend: str, tmp_path: Path) -> None:
+    """--lookahead used to reach only the fast backend: pybullet/loop ran 1.5 m whatever was asked."""
+    pytest.importorskip("pybullet")
+
+    def path_lengths(*extra: str) -> list[float]:
+        out = tmp_path / f"{backend}{'_'.join(extra)}.json"
+        argv = ["--policy", "greedy", "--env-type", "maze", "--episodes", "1", "--seed", "7", "--no-progress",
+                "--backend", backend, "--guidance", "map", "--json", str(out), *extra]
+        assert eval_main(argv) == 0
+        return [r["path_length"] for r in json.loads(out.read_text())[0]["records"]]
+
+    default = path_lengths()
+    assert path_lengths("--lookahead", "1.5") == default  # the default is what ran before
+    assert path_lengths("--lookahead", "0.5") != default

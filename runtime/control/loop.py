@@ -659,7 +659,13 @@ class ControlLoop:
     def _current_odom(self) -> _Odom | None:
         if self.use_wheel_odom:
             wo = self.motors.wheel_odometry()
-            return None if wo is None or wo.t is None else _Odom(wo.x, wo.y, wo.yaw, wo.v, wo.omega, wo.t)
+            if wo is None or wo.t is None:
+                return None
+            if not all(math.isfinite(v) for v in (wo.x, wo.y, wo.yaw, wo.v, wo.omega)):
+                # a nan/inf encoder estimate (a float off the CAN bus, unchecked) made a nan state for the policy
+                # and a nan measured velocity for the shield: no usable odometry, the cycle stops (no_odom)
+                return None
+            return _Odom(wo.x, wo.y, wo.yaw, wo.v, wo.omega, wo.t)
         return self.odom
 
     def _image_input(self, now: float) -> np.ndarray | None:

@@ -1389,6 +1389,8 @@ class ShieldedPolicy:
 
     def act(self, obs: Mapping[str, Any]) -> Action:
         q = np.asarray(self.inner.q_values(obs["scan"], obs["state"], obs.get("image")), dtype=np.float64)
+        if q.ndim != 2 or q.shape[1] != len(self.actions):  # (a (A,) row was taken for A robots)
+            raise ValueError(f"shield: Q-values of shape {q.shape} for a table of {len(self.actions)} actions")
         self.last_q = q[0] if len(q) == 1 else None
         if len(q) != len(self.vec.shields):
             self.vec.reset(len(q))

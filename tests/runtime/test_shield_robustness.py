@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 import os
 import warnings
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -260,6 +261,29 @@ def test_select_one_reads_a_one_dimensional_scan_whole() -> None:
     assert flat == batch and flat.action != STRAIGHT
     with pytest.raises(ValueError, match="select_one"):
         VecShield(ACTIONS, ShieldParams()).select_one({**obs, "ranges": np.stack([r, r])}, q)
+
+
+class _FixedQ:
+    """A Q-policy stand-in returning the Q-values it is given."""
+
+    def __init__(self, q: np.ndarray) -> None:
+        self.meta = SimpleNamespace(actions=ACTIONS, control_period_s=0.1, image=None)
+        self.q = q
+
+    def q_values(self, scan: Any, state: Any, image: Any = None) -> np.ndarray:
+        return self.q
+
+
+@pytest.mark.parametrize("shape", [(len(ACTIONS),), (1, 3), (1, len(ACTIONS) + 1), (2, 5)])
+def test_shielded_policy_refuses_q_values_of_another_shape(shape: tuple[int, ...]) -> None:
+    # before: a (A,) row was taken for A robots, (N, A') broadcast against the table or raised numpy's message
+    obs = {"scan": None, "state": None, "ranges": np.full((1, 720), 2.0), "angle_min": -math.pi,
+           "angle_increment": 2 * math.pi / 720, "pose": np.zeros((1, 3)), "velocity": np.zeros((1, 2)), "t": 0.0}
+    policy = ShieldedPolicy(_FixedQ(np.zeros(shape)))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"^shield: Q-values of shape"):
+        policy.act(obs)
+    policy.inner.q = np.zeros((1, len(ACTIONS)))  # type: ignore[attr-defined]
+    assert 0 <= int(policy.act(obs).index[0]) < len(ACTIONS)
 
 
 # --- time and the tracker ------------------------------------------------------------------------------------------

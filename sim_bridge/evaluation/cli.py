@@ -8,6 +8,7 @@ never overlap. Every policy sees the same scenarios, so tables compare like with
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import replace
@@ -29,6 +30,8 @@ from hdlrm.sim_bridge.worlds import ENV_TYPES, EVAL_SEED_OFFSET, Scenario, World
 
 #: A trace: scenario seed -> {"scenario": Scenario, "xy": (T, 2) robot path, "peds": per-step (P, 2) positions}
 Traces = dict[int, dict[str, Any]]
+
+log = logging.getLogger(__name__)
 
 
 def run_fast(policy: Policy, env_type: str, episodes: int, seed: int = 0, n_envs: int = 16,
@@ -60,8 +63,12 @@ def run_fast(policy: Policy, env_type: str, episodes: int, seed: int = 0, n_envs
     wanted = {episode_seed("eval", seed, k) for k in trace_seeds}
     traces: Traces = {}
 
+    crowd: dict[int, int] = {}  # scenario seed -> people placed, when the config is overridden (--humans)
+
     def start_trace(i: int) -> None:
         s = int(sim.ep_seed[i])
+        if world_config is not None and first <= s <= last:
+            crowd.setdefault(s, sim.scenario(i).peds.count)
         if s in wanted and s not in traces:
             traces[s] = {"scenario": sim.scenario(i), "xy": [sim.pose[i, :2].copy()],
                          "peds": [sim.peds.pos[i, : sim.scenario(i).peds.count].copy()]}
@@ -92,7 +99,21 @@ def run_fast(policy: Policy, env_type: str, episodes: int, seed: int = 0, n_envs
                     progress.update(1)
             start_trace(i)
     out = {s: {"scenario": t["scenario"], "xy": np.array(t["xy"]), "peds": t["peds"]} for s, t in traces.items()}
+    warn_fewer_people(env_type, world_config, list(crowd.values()))
     return [records[s] for s in sorted(records)], out
+
+
+def warn_fewer_people(env_type: str, world_config: WorldConfig | None, counts: Sequence[int]) -> None:
+    """Say so when scenarios hold fewer people than the config asks for: a crowd circle saturates (its
+    rejection sampling gives up, sim_bridge/worlds/layouts/crowd.py), so "--humans 30" in circle_crossing
+    places about 21; without this a table labelled n=30 would silently describe a sparser crowd."""
+    if world_config is None or not counts:
+        return
+    asked = world_config.n_peds[0]
+    if min(counts) < asked:
+        log.warning("%s: %d of %d scenarios hold fewer people than the %d asked for (%d-%d, mean %.1f): the "
+                    "placement saturates (docs/worlds.md)", env_type, sum(c < asked for c in counts), len(counts),
+                    asked, min(counts), max(counts), float(np.mean(counts)))
 
 
 def episode_changed(policy: Policy, rows: np.ndarray) -> None:

@@ -96,3 +96,14 @@ def test_lookahead_reaches_the_pybullet_and_loop_backends(backend: str, tmp_path
     default = path_lengths()
     assert path_lengths("--lookahead", "1.5") == default  # the default is what ran before
     assert path_lengths("--lookahead", "0.5") != default
+
+
+def test_a_saturated_crowd_circle_is_reported(capsys: pytest.CaptureFixture[str]) -> None:
+    """--humans 30 in circle_crossing places about 21 people (the placement gives up): say so, once."""
+    argv = ["--policy", "greedy", "--env-type", "circle_crossing", "--episodes", "2", "--seed", "7",
+            "--no-progress", "--humans"]
+    assert eval_main([*argv, "5"]) == 0
+    assert "fewer people" not in capsys.readouterr().err
+    assert eval_main([*argv, "30"]) == 0  # main's logging handler writes to the (captured) stderr
+    err = capsys.readouterr().err
+    assert err.count("WARNING") == 1 and "2 of 2 scenarios hold fewer people than the 30 asked for" in err

@@ -557,7 +557,9 @@ class SafetyShield:
 
     def admissible(self, ranges: np.ndarray, angle_min: float, angle_increment: float, v0: float, w0: float,
                    pose: tuple[float, float, float] = (0.0, 0.0, 0.0), t: float = 0.0) -> tuple[np.ndarray, int]:
-        """(admissible mask (A,), number of moving obstacles). ranges: metres, +inf = no return, robot frame."""
+        """(admissible mask (A,), number of moving obstacles). ranges: metres, +inf = no return, nan / -inf =
+        invalid (left out of their sector, :meth:`_valid_ranges`), robot frame. Non-finite velocity, pose or
+        angles, and ranges that are not one row of real numbers, raise a one-line ValueError."""
         p = self.p
         r = raw = np.asarray(ranges)
         if r.ndim != 1 or not r.size or r.dtype.kind not in "fiub":

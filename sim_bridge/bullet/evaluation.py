@@ -74,9 +74,11 @@ def run_pybullet(policy_spec: str, env_type: str, episodes: int, seed: int = 0, 
     records = []
     guide = SimGuidance(guidance, 1, for_model(guidance_cfg, meta))
     view: RobotView | None = None
+    people: list[int] = []  # per scenario: the people it holds (a saturated crowd circle holds fewer)
     try:
         for k in range(episodes):
             sc = make_scenario(env_type, episode_seed("eval", seed, k), world_config)
+            people.append(sc.peds.count)
             if bridge is None:
                 bridge = BridgeSim(sc, bus, physics_hz=physics_hz, sensor_hz=sensor_hz, camera=image)
             else:
@@ -131,6 +133,9 @@ def run_pybullet(policy_spec: str, env_type: str, episodes: int, seed: int = 0, 
         if bridge is not None:
             bridge.close()
         bus.shutdown()
+    from hdlrm.sim_bridge.evaluation.cli import warn_fewer_people  # the fast backend's warning, word for word
+
+    warn_fewer_people(env_type, world_config, people)
     return records
 
 

@@ -98,10 +98,13 @@ def test_lookahead_reaches_the_pybullet_and_loop_backends(backend: str, tmp_path
     assert path_lengths("--lookahead", "0.5") != default
 
 
-def test_a_saturated_crowd_circle_is_reported(capsys: pytest.CaptureFixture[str]) -> None:
+@pytest.mark.parametrize("backend", ["fast", "pybullet"])
+def test_a_saturated_crowd_circle_is_reported(backend: str, capsys: pytest.CaptureFixture[str]) -> None:
     """--humans 30 in circle_crossing places about 21 people (the placement gives up): say so, once."""
+    if backend == "pybullet":
+        pytest.importorskip("pybullet")
     argv = ["--policy", "greedy", "--env-type", "circle_crossing", "--episodes", "2", "--seed", "7",
-            "--no-progress", "--humans"]
+            "--no-progress", "--backend", backend, "--humans"]
     assert eval_main([*argv, "5"]) == 0
     assert "fewer people" not in capsys.readouterr().err
     assert eval_main([*argv, "30"]) == 0  # main's logging handler writes to the (captured) stderr

@@ -327,8 +327,8 @@ def test_many_small_segments_are_bounded_work() -> None:
 # --- ShieldParams at the limits of their ranges --------------------------------------------------------------------
 LIMITS: dict[str, list[Any]] = {
     "robot_radius_m": [0.01, 2.0], "accel_max_mps2": [0.05, 20.0], "alpha_max_radps2": [0.1, 50.0],
-    "horizon_s": [1.0, 5.0], "steps": [1, 50], "margin_m": [0.0, 1.0], "ttc_min_s": [0.0, 1.0],
-    "ttc_moving_min_s": [0.0, 1.0], "bins": [8, 4096], "segment_jump_m": [0.01, 2.0], "max_width_m": [0.1, 5.0],
+    "horizon_s": [0.1, 1.0, 5.0], "steps": [1, 50], "margin_m": [0.0, 1.0], "ttc_min_s": [0.0, 0.1, 1.0, 5.0],
+    "ttc_moving_min_s": [0.0, 0.1, 1.0], "bins": [8, 4096], "segment_jump_m": [0.01, 2.0], "max_width_m": [0.1, 5.0],
     "gate_m": [0.05, 2.0], "min_speed_mps": [0.0, 0.15], "max_speed_mps": [0.2, 10.0],
     "velocity_smoothing": [0.0, 0.95], "min_segment_sectors": [1, 64], "confirm_cycles": [1, 10],
     "moving_margin_scale": [0.0, 1.0], "stop_floor_m": [0.0, 1.0], "fallback": ["least_bad", "max_clearance",

@@ -14,7 +14,9 @@ builds the scan layout) and the tracker's candidate segments. Cases:
 * ``noise N``: uniform random ranges 0.3-3 m (every beam near, many one-beam segments);
 * ``nan N``: a wall at 0.5 m with every other beam nan (the slow path that leaves invalid beams out of a
   sector's minimum);
-* ``fast v0``: a measured 2.5 m/s (above the table's 0.8: a larger reach, more points).
+* ``fast v0``: a measured 2.5 m/s (above the table's 0.8: a larger reach, more points);
+* ``table 200``: random ranges as in ``noise 720`` with a 200-entry table (20 speeds x 10 yaw rates, 10 of them
+  in-place turns: the stop check's (action, turn) pairs grow with their product).
 
 ``--baseline FILE`` times another shield.py (e.g. ``git show HEAD~3:runtime/control/shield.py > /tmp/old.py``)
 on the same cases, in the same process. No assertion: the numbers are for docs/shield.md and the report.
@@ -44,9 +46,14 @@ def comb(n: int) -> np.ndarray:
     return np.where((np.arange(n) // width) % 2 == 0, 1.0, 1.3)
 
 
-def cases() -> list[tuple[str, Callable[[int], np.ndarray], float]]:
+BIG_TABLE = [(float(v), float(w)) for v in np.round(np.linspace(0.0, 0.8, 20), 3) for w in np.linspace(-1.2, 1.2, 10)]
+
+Case = tuple[str, Callable[[int], np.ndarray], float]
+
+
+def cases() -> list[Case]:
     rng = np.random.default_rng(0)
-    out: list[tuple[str, Callable[[int], np.ndarray], float]] = []
+    out: list[Case] = []
     for n in (720, 721, 2000, 5000, 8192):
         out.append((f"comb {n}", lambda k, n=n: comb(n), 0.3))
     for n in (720, 5000):
@@ -56,6 +63,7 @@ def cases() -> list[tuple[str, Callable[[int], np.ndarray], float]]:
     nan_wall[::2] = np.nan
     out.append(("nan 720", lambda k: nan_wall, 0.3))
     out.append(("fast v0 2.5 (noise 720)", lambda k: rng.uniform(0.3, 3.0, 720), 2.5))
+    out.append(("table 200 (noise 720)", lambda k: rng.uniform(0.3, 3.0, 720), 0.3))
     return out
 
 
@@ -71,9 +79,11 @@ def load(path: str | None) -> ModuleType:
     return mod
 
 
-def run(mod: ModuleType, scan: Callable[[int], np.ndarray], v0: float, cycles: int) -> tuple[list[float], int]:
-    sh = mod.SafetyShield(ACTIONS, mod.ShieldParams())
-    q = np.linspace(0.0, 1.0, len(ACTIONS))
+def run(mod: ModuleType, name: str, scan: Callable[[int], np.ndarray], v0: float, cycles: int
+        ) -> tuple[list[float], int]:
+    table = BIG_TABLE if name.startswith("table") else ACTIONS
+    sh = mod.SafetyShield(table, mod.ShieldParams())
+    q = np.linspace(0.0, 1.0, len(table))
     times = []
     for k in range(cycles):
         r = scan(k)
@@ -93,7 +103,7 @@ def main() -> None:
     print(f"{'case':28s} {'shield':9s} {'median ms':>10s} {'max ms':>9s} {'segments':>9s}")
     for name, scan, v0 in cases():
         for label, mod in mods:
-            times, segs = run(mod, scan, v0, args.cycles)
+            times, segs = run(mod, name, scan, v0, args.cycles)
             print(f"{name:28s} {label:9s} {1e3 * statistics.median(times):10.3f} {1e3 * max(times):9.3f} {segs:9d}")
 
 

@@ -304,6 +304,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if bad is not None:
         print(f"hdlrm-eval: {bad}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    if args.guidance == "none" and args.lookahead != SimGuidanceConfig.lookahead_m:
+        log.warning("--lookahead %s has no effect without --guidance map|online", args.lookahead)
     types = list(ENV_TYPES) if args.env_type == "all" else [args.env_type]
     try:
         robot = default_config(types[0]).robot
@@ -384,7 +386,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             other = f"{other}+{args.guidance}"  # the baseline gets the same sub-goals
         traces[other] = tr2
         plot_trajectories(args.plot, traces, title=f"{label} vs {other} ({types[0]})")
-        print(f"trajectories written to {args.plot}")
+        # beside the table: with --json - standard output holds the JSON document and nothing else
+        print(f"trajectories written to {args.plot}", file=sys.stderr if args.json == "-" else sys.stdout)
     return 0
 
 

@@ -49,10 +49,13 @@ def test_output_paths_that_cannot_be_written_exit_2(tmp_path: Path, capsys: pyte
     assert err.count("is a directory") == 2 and "is a file" in err and "Traceback" not in err
 
 
-def test_plot_into_a_new_folder_is_made_like_json(tmp_path: Path) -> None:
-    plot, js = tmp_path / "new" / "p.png", tmp_path / "other" / "r.json"
-    assert eval_main([*FAST, "--plot", str(plot), "--json", str(js)]) == 0  # --plot was FileNotFoundError
-    assert plot.stat().st_size > 0 and js.is_file()
+def test_plot_into_a_new_folder_is_made_like_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    plot = tmp_path / "new" / "p.png"
+    assert eval_main([*FAST, "--plot", str(plot), "--json", "-"]) == 0  # --plot was FileNotFoundError
+    assert plot.stat().st_size > 0
+    out = capsys.readouterr()
+    assert json.loads(out.out)[0]["episodes"] == 1  # stdout is the JSON alone (the plot's line was appended)
+    assert "trajectories written to" in out.err
 
 
 def test_loop_backend_refuses_world_overrides_as_bad_input(capsys: pytest.CaptureFixture[str]) -> None:
@@ -110,3 +113,10 @@ def test_a_saturated_crowd_circle_is_reported(backend: str, capsys: pytest.Captu
     assert eval_main([*argv, "30"]) == 0  # main's logging handler writes to the (captured) stderr
     err = capsys.readouterr().err
     assert err.count("WARNING") == 1 and "2 of 2 scenarios hold fewer people than the 30 asked for" in err
+
+
+def test_lookahead_without_guidance_is_reported(capsys: pytest.CaptureFixture[str]) -> None:
+    assert eval_main([*FAST, "--lookahead", "3"]) == 0  # it used to be ignored without a word
+    assert "--lookahead 3.0 has no effect without --guidance" in capsys.readouterr().err
+    assert eval_main([*FAST, "--lookahead", "3", "--guidance", "map"]) == 0
+    assert "no effect" not in capsys.readouterr().err

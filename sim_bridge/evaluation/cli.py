@@ -342,6 +342,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         except ModuleNotFoundError as e:
             print(f"hdlrm-eval: {missing_extra(e) or one_line(e)}", file=sys.stderr)
             return EXIT_BAD_INPUT
+        except HdlrmError as e:  # e.g. a cluster address nobody answers at
+            print(f"hdlrm-eval: {one_line(e)}", file=sys.stderr)
+            return exit_code(e)
     try:
         for t in types:
             if t in records:

@@ -14,11 +14,16 @@ independent, which is where a sweep spends its time anyway (docs/scale-out.md).
 from __future__ import annotations
 
 import os
+import socket
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from hdlrm.runtime.contract.errors import SimError
 from hdlrm.sim_bridge.task.metrics import EpisodeRecord
+
+#: How long a HOST:PORT cluster address may take to accept a TCP connection before ray.init is tried.
+CONNECT_TIMEOUT_S = 5.0
 
 
 @dataclass(frozen=True)
@@ -63,8 +68,25 @@ def init_ray(address: str | None, num_cpus: int | None = None) -> Any:
             ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False,
                      _node_ip_address="127.0.0.1", configure_logging=False)
         else:
-            ray.init(address=address, log_to_driver=False, configure_logging=False)
+            check_reachable(address)
+            try:
+                ray.init(address=address, log_to_driver=False, configure_logging=False)
+            except ConnectionError as e:  # "auto" with no cluster running
+                raise SimError(f"no Ray cluster at '{address}': {str(e).splitlines()[0]}") from None
     return ray
+
+
+def check_reachable(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
+    """Raise SimError unless ``HOST:PORT`` (or ``ray://HOST:PORT``) accepts a TCP connection within
+    ``timeout_s``: ray.init retries an address nobody listens on for minutes, so a mistyped cluster
+    address looked like a hang. Other forms ("auto") are left to Ray."""
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not host or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as e:
+        raise SimError(f"no Ray cluster answers at {address}: {e.strerror or e}") from None
 
 
 def run_units(units: Sequence[EvalUnit], address: str | None = None, cpus_per_unit: float = 1.0,

@@ -5,6 +5,7 @@ it is one line on stderr and exit 2 before anything runs. Also the table shows o
 from __future__ import annotations
 
 import json
+import socket
 from pathlib import Path
 
 import pytest
@@ -120,3 +121,21 @@ def test_lookahead_without_guidance_is_reported(capsys: pytest.CaptureFixture[st
     assert "--lookahead 3.0 has no effect without --guidance" in capsys.readouterr().err
     assert eval_main([*FAST, "--lookahead", "3", "--guidance", "map"]) == 0
     assert "no effect" not in capsys.readouterr().err
+
+
+def test_a_ray_address_nobody_answers_at_fails_at_once(capsys: pytest.CaptureFixture[str]) -> None:
+    """ray.init retried such an address for minutes (killed at 90 s in the audit): now one line, exit 1."""
+    pytest.importorskip("ray")
+    from hdlrm.sim_bridge.evaluation.distributed import check_reachable
+
+    with socket.socket() as listening:
+        listening.bind(("127.0.0.1", 0))
+        listening.listen()
+        check_reachable(f"127.0.0.1:{listening.getsockname()[1]}")  # answers: no error
+        check_reachable(f"ray://127.0.0.1:{listening.getsockname()[1]}")
+    with socket.socket() as closed:
+        closed.bind(("127.0.0.1", 0))
+        port = closed.getsockname()[1]  # bound, never listening: connections are refused
+        assert eval_main([*FAST, "--ray", f"127.0.0.1:{port}"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith(f"hdlrm-eval: no Ray cluster answers at 127.0.0.1:{port}") and "Traceback" not in err

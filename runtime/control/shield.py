@@ -380,7 +380,8 @@ class SafetyShield:
         # give the same rollouts bit for bit (x + -0.0 = x, 0 - -0.0 = 0).
         self._rollout_vw: tuple[float, float] | None = None
         self._traj_vw: tuple[float, float] | None = None
-        self._rf_min = math.inf  # the last cycle's nearest sector range (nan if a range is nan)
+        self._rf_min = math.inf  # the last cycle's nearest sector range
+        self._hidden: tuple[np.ndarray, np.ndarray] | None = None  # the cycle's _hidden_points
         self.reset()
 
     def reset(self) -> None:
@@ -646,6 +647,10 @@ class SafetyShield:
         self._static_ok = ok  # the actions admissible against the static points (fallback_walls_first)
         self._last_near = near if any_near else None
         self._static_first = None  # the check's per-step nearest values, when it ran on points
+        # a pooled sector whose minimum lies inside the footprint (an invalid beam the runtime puts at range_min,
+        # a point the robot already overlaps) does not hide the sector's beams outside it: the nearest of those is
+        # checked too (the hold check and the stop check; rare: the nearest sector decides whether to look)
+        self._hidden = self._hidden_points(raw, g, rf, reach) if k > 1 and rf_min < p.robot_radius_m else None
         if any_near and ks:
             # for the admissibility check only points the first ks steps can come close to matter: the robot
             # travels at most max(|v0|, table max) * t there, so farther points cannot violate (exact cull)
@@ -656,13 +661,21 @@ class SafetyShield:
                 pts = self._no_rows
             else:  # rf < cull < reach is inside near unless movers' points were taken out of it
                 pts = g.rows(rf < cull if near_is_reach else near & (rf < cull))
-            if len(pts):
+            hidden = None if self._hidden is None else self._hidden[0][self._hidden[1] < cull]
+            if len(pts) or (hidden is not None and len(hidden)):
                 self._ensure_rollouts()
-                d2 = np.minimum.reduce(pts @ self._xy1_static, axis=0)  # |X - p|^2 - reach^2 - |X|^2, nearest p
-                viol_first = np.less(d2, self._neg_norm2_static, out=self._viol_first_flat)
-                ok = np.logical_or.reduce(self._viol_first_rows, axis=0)
-                np.logical_not(ok, out=ok)
-                self._static_first = (d2, viol_first)
+                if len(pts):
+                    d2 = np.minimum.reduce(pts @ self._xy1_static, axis=0)  # |X - p|^2 - reach^2 - |X|^2, nearest
+                    viol_first = np.less(d2, self._neg_norm2_static, out=self._viol_first_flat)
+                    ok = np.logical_or.reduce(self._viol_first_rows, axis=0)
+                    np.logical_not(ok, out=ok)
+                    self._static_first = (d2, viol_first)  # (the fallback's ranking: the sectors' points)
+                else:
+                    ok = self._all_ok.copy()
+                    self._viol_first_flat.fill(False)
+                if hidden is not None and len(hidden):
+                    hidden_viol = np.less(np.minimum.reduce(hidden @ self._xy1_static, axis=0), self._neg_norm2_static)
+                    ok &= ~np.logical_or.reduce(hidden_viol.reshape(ks, self._n_actions), axis=0)
                 self._static_ok = ok
                 if self._stop_check and not ok.all():
                     if p.moving_rule == "hold":  # after the discs: only the actions they leave need the stop
@@ -751,6 +764,30 @@ class SafetyShield:
         rf: np.ndarray = np.minimum(x, self._no_return_0d, out=g.rf)
         return rf
 
+    def _hidden_points(self, raw: np.ndarray, g: _ScanLayout, rf: np.ndarray, reach: float
+                       ) -> tuple[np.ndarray, np.ndarray] | None:
+        """The hold check's point rows (P, 3) and ranges (P,) of the beams a pooled sector's minimum hides: in each
+        sector whose minimum is inside the footprint (< robot_radius_m), its nearest beam outside it, within
+        ``reach``, at the beam's own angle. None when there is none. A point inside the footprint only forbids
+        coming closer to itself; as its sector's minimum it hid the rest of the sector, and an admitted action
+        drove into a thin object beside an invalid beam (the runtime's range_min point)."""
+        inside = np.flatnonzero(rf < self._radius_0d)
+        beams = np.asarray(raw).reshape(-1, g.pool).take(inside, axis=0)  # (S, pool)
+        outer = np.where(beams >= self._radius_0d, beams, np.inf)  # (a nan beam compares False: not outside)
+        j = outer.argmin(axis=1)
+        r = outer[np.arange(len(j)), j].astype(np.float64)
+        keep = r < reach
+        if not keep.any():
+            return None
+        r = r[keep]
+        angle = g.angle_min + g.inc * (inside[keep] * g.pool + j[keep])
+        rows = np.empty((len(r), 3))
+        rows[:, 0] = -2.0 * r * np.cos(angle)
+        rows[:, 1] = -2.0 * r * np.sin(angle)
+        reach_i = np.minimum(r - 0.01, self._reach_static)  # > 0: r >= robot_radius_m >= 0.01
+        rows[:, 2] = r * r - reach_i * reach_i
+        return rows, r
+
     def _stop_admissible(self, ok: np.ndarray, cand: np.ndarray, rf: np.ndarray, near: np.ndarray,
                          g: _ScanLayout) -> None:
         """static_rule "hold_or_stop": set ``ok`` (written in place) for the actions of ``cand`` (ones the static
@@ -784,14 +821,33 @@ class SafetyShield:
             last -= reach * reach
             movers = self._mover_mask()
             rows[:, 2] = last if movers is None else np.where(movers.take(sel), rows[:, 2], last)
+            rows = self._with_hidden_stop_rows(rows)
             d2 = np.minimum.reduce(rows @ x1, axis=0)
             viol = np.less(d2, neg).reshape(n_t, n_c, n_b)
             stops = np.logical_or.reduce(viol, axis=0)  # (C, B): this action, then this turn, violates
             np.logical_not(stops, out=stops)
             stops &= self._stop_at_rest[idx]
+        elif self._hidden is not None and (hidden := self._with_hidden_stop_rows(self._no_rows)).size:
+            d2 = np.minimum.reduce(hidden @ x1, axis=0)
+            stops = ~np.logical_or.reduce(np.less(d2, neg).reshape(n_t, n_c, n_b), axis=0)
+            stops &= self._stop_at_rest[idx]
         else:  # nothing within the stops' reach
             stops = self._stop_at_rest[idx]
         ok[idx[np.logical_or.reduce(stops, axis=1)]] = True
+
+    def _with_hidden_stop_rows(self, rows: np.ndarray) -> np.ndarray:
+        """``rows`` and the stop check's rows of the hidden beams (:meth:`_hidden_points`) within the stops' reach."""
+        if self._hidden is None:
+            return rows
+        hidden_rows, r = self._hidden
+        sel = r < self._stop_cull
+        if not sel.any():
+            return rows
+        r = r[sel]
+        extra = hidden_rows[sel].copy()
+        reach = np.minimum(np.maximum(r - 0.01, np.minimum(r - 1e-6, self._stop_floor)), self._reach_static)
+        extra[:, 2] = r * r - reach * reach
+        return np.concatenate([rows, extra])
 
     def _stop_rollouts(self) -> None:
         """The stop check's rollouts of every (action, in-place turn) pair from the buffers' measured velocity:
@@ -1176,6 +1232,7 @@ class _ScanLayout:
 
     def __init__(self, n: int, bins: int, angle_min: float, inc: float):
         self.pool = n // bins if n >= bins and n % bins == 0 else 1
+        self.angle_min, self.inc = angle_min, inc  # (the beams' own angles: SafetyShield._hidden_points)
         k = self.pool
         m = n // k
         angle = angle_min + inc * (np.arange(m) * k + 0.5 * (k - 1))

@@ -172,6 +172,50 @@ def test_an_invalid_beam_does_not_hide_an_object_in_its_sector(fill: float) -> N
         assert np.array_equal(ok, plain)
 
 
+@st.composite
+def thin_objects_beside_invalid_beams(draw: Any) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """(ranges as the loop hands them, the same without the invalid beams, v0, w0): 720 beams, thin objects one
+    beam wide whose pooled sectors' other beams are invalid, which the loop puts at range_min (0.05-0.15 m)."""
+    r = np.full(720, np.inf)
+    for _ in range(draw(st.integers(1, 8))):
+        sector = draw(st.integers(0, 179))
+        r[4 * sector + draw(st.integers(0, 3))] = draw(st.floats(0.4, 1.2))
+        for b in range(4):
+            if math.isinf(r[4 * sector + b]) and draw(st.booleans()):
+                r[4 * sector + b] = draw(st.sampled_from([0.05, 0.1, 0.15]))
+    return r, np.where(r < 0.2, np.inf, r), draw(st.floats(0.3, 0.9)), draw(st.floats(-1.5, 1.5))
+
+
+@PROPERTY
+@given(thin_objects_beside_invalid_beams(), st.sampled_from(["hold", "hold_or_stop"]))
+def test_a_point_inside_the_footprint_does_not_hide_its_sector(scene: tuple[np.ndarray, np.ndarray, float, float],
+                                                                rule: str) -> None:
+    # the sector's minimum is the range_min point, which only forbids coming closer to itself; before, an admitted
+    # action could drive into the thin object beside it (10 of 3000 random scenes of this kind; the targeted case
+    # above is one of them)
+    ranges, objects, v0, w0 = scene
+    p = ShieldParams(static_rule=rule, track_moving=False)
+    inc = 2 * math.pi / 720
+    ok, _ = SafetyShield(ACTIONS, p).admissible(ranges, -math.pi, inc, v0, w0)
+    assert not unsafe_admitted(ok, objects, -math.pi, inc, v0, w0, p, pooling_tolerance(720, p))
+
+
+def test_a_range_min_point_does_not_hide_a_thin_object_in_its_sector() -> None:
+    # a post 0.5 m away at 42 degrees (beam 444), two invalid beams of its sector at range_min = 0.05 m, the robot at
+    # 0.55 m/s turning towards it: before, the sector read 0.05 m and (0.8, 1.2) was admitted into the post
+    r = np.full(720, np.inf)
+    r[444], r[445], r[447] = 0.5, 0.05, 0.05
+    post = np.where(r < 0.2, np.inf, r)
+    inc = 2 * math.pi / 720
+    for rule in ("hold", "hold_or_stop"):
+        p = ShieldParams(static_rule=rule, track_moving=False)
+        ok, _ = SafetyShield(ACTIONS, p).admissible(r, -math.pi, inc, 0.55, 0.9)
+        assert not unsafe_admitted(ok, post, -math.pi, inc, 0.55, 0.9, p, pooling_tolerance(720, p))
+        assert not ok[ACTIONS.index((0.8, 1.2))]
+        alone, _ = SafetyShield(ACTIONS, p).admissible(post, -math.pi, inc, 0.55, 0.9)
+        assert not (ok & ~alone).any()  # the range_min points add nothing the post alone would not forbid
+
+
 def test_a_scan_of_nothing_valid_is_an_obstacle_at_the_sensor_not_an_error() -> None:
     inc = 2 * math.pi / 720
     for fill in (np.nan, -np.inf):

@@ -661,8 +661,8 @@ class SafetyShield:
                 pts = self._no_rows
             else:  # rf < cull < reach is inside near unless movers' points were taken out of it
                 pts = g.rows(rf < cull if near_is_reach else near & (rf < cull))
-            hidden = None if self._hidden is None else self._hidden[0][self._hidden[1] < cull]
-            if len(pts) or (hidden is not None and len(hidden)):
+            hidden = None if self._hidden is None else self._hidden[0]
+            if len(pts) or hidden is not None:
                 self._ensure_rollouts()
                 if len(pts):
                     d2 = np.minimum.reduce(pts @ self._xy1_static, axis=0)  # |X - p|^2 - reach^2 - |X|^2, nearest
@@ -673,7 +673,7 @@ class SafetyShield:
                 else:
                     ok = self._all_ok.copy()
                     self._viol_first_flat.fill(False)
-                if hidden is not None and len(hidden):
+                if hidden is not None:
                     hidden_viol = np.less(np.minimum.reduce(hidden @ self._xy1_static, axis=0), self._neg_norm2_static)
                     ok &= ~np.logical_or.reduce(hidden_viol.reshape(ks, self._n_actions), axis=0)
                 self._static_ok = ok
@@ -766,27 +766,32 @@ class SafetyShield:
 
     def _hidden_points(self, raw: np.ndarray, g: _ScanLayout, rf: np.ndarray, reach: float
                        ) -> tuple[np.ndarray, np.ndarray] | None:
-        """The hold check's point rows (P, 3) and ranges (P,) of the beams a pooled sector's minimum hides: in each
-        sector whose minimum is inside the footprint (< robot_radius_m), its nearest beam outside it, within
-        ``reach``, at the beam's own angle. None when there is none. A point inside the footprint only forbids
+        """The hold and the stop check's point rows, (P, 3) each, of the beams a pooled sector's minimum hides: in
+        each sector whose minimum is inside the footprint (< robot_radius_m), its nearest beam outside it, within
+        ``reach``, at the beam's own angle. None when there is none (rows beyond a check's cull cannot violate
+        there: they are not culled). A point inside the footprint only forbids
         coming closer to itself; as its sector's minimum it hid the rest of the sector, and an admitted action
         drove into a thin object beside an invalid beam (the runtime's range_min point)."""
         inside = np.flatnonzero(rf < self._radius_0d)
         beams = np.asarray(raw).reshape(-1, g.pool).take(inside, axis=0)  # (S, pool)
         outer = np.where(beams >= self._radius_0d, beams, np.inf)  # (a nan beam compares False: not outside)
-        j = outer.argmin(axis=1)
-        r = outer[np.arange(len(j)), j].astype(np.float64)
-        keep = r < reach
+        beam = inside * g.pool + outer.argmin(axis=1)  # each sector's nearest beam outside (any, if none is)
+        r = np.asarray(raw).take(beam).astype(np.float64)
+        keep = (r >= self._radius_0d) & (r < reach)
         if not keep.any():
             return None
-        r = r[keep]
-        angle = g.angle_min + g.inc * (inside[keep] * g.pool + j[keep])
+        r, beam = r[keep], beam[keep]
+        unit = g.beam_unit()
         rows = np.empty((len(r), 3))
-        rows[:, 0] = -2.0 * r * np.cos(angle)
-        rows[:, 1] = -2.0 * r * np.sin(angle)
+        np.multiply(unit[0].take(beam), r, out=rows[:, 0])  # -2 x, -2 y, as the sectors' rows
+        np.multiply(unit[1].take(beam), r, out=rows[:, 1])
+        r2 = r * r
         reach_i = np.minimum(r - 0.01, self._reach_static)  # > 0: r >= robot_radius_m >= 0.01
-        rows[:, 2] = r * r - reach_i * reach_i
-        return rows, r
+        rows[:, 2] = r2 - reach_i * reach_i
+        stop_rows = rows.copy()  # the stop check's reach (as _stop_admissible's for the sectors' points)
+        reach_i = np.minimum(np.maximum(r - 0.01, np.minimum(r - 1e-6, self._stop_floor)), self._reach_static)
+        stop_rows[:, 2] = r2 - reach_i * reach_i
+        return rows, stop_rows
 
     def _stop_admissible(self, ok: np.ndarray, cand: np.ndarray, rf: np.ndarray, near: np.ndarray,
                          g: _ScanLayout) -> None:
@@ -821,33 +826,20 @@ class SafetyShield:
             last -= reach * reach
             movers = self._mover_mask()
             rows[:, 2] = last if movers is None else np.where(movers.take(sel), rows[:, 2], last)
-            rows = self._with_hidden_stop_rows(rows)
+            if self._hidden is not None:
+                rows = np.concatenate([rows, self._hidden[1]])
             d2 = np.minimum.reduce(rows @ x1, axis=0)
             viol = np.less(d2, neg).reshape(n_t, n_c, n_b)
             stops = np.logical_or.reduce(viol, axis=0)  # (C, B): this action, then this turn, violates
             np.logical_not(stops, out=stops)
             stops &= self._stop_at_rest[idx]
-        elif self._hidden is not None and (hidden := self._with_hidden_stop_rows(self._no_rows)).size:
-            d2 = np.minimum.reduce(hidden @ x1, axis=0)
+        elif self._hidden is not None:
+            d2 = np.minimum.reduce(self._hidden[1] @ x1, axis=0)
             stops = ~np.logical_or.reduce(np.less(d2, neg).reshape(n_t, n_c, n_b), axis=0)
             stops &= self._stop_at_rest[idx]
         else:  # nothing within the stops' reach
             stops = self._stop_at_rest[idx]
         ok[idx[np.logical_or.reduce(stops, axis=1)]] = True
-
-    def _with_hidden_stop_rows(self, rows: np.ndarray) -> np.ndarray:
-        """``rows`` and the stop check's rows of the hidden beams (:meth:`_hidden_points`) within the stops' reach."""
-        if self._hidden is None:
-            return rows
-        hidden_rows, r = self._hidden
-        sel = r < self._stop_cull
-        if not sel.any():
-            return rows
-        r = r[sel]
-        extra = hidden_rows[sel].copy()
-        reach = np.minimum(np.maximum(r - 0.01, np.minimum(r - 1e-6, self._stop_floor)), self._reach_static)
-        extra[:, 2] = r * r - reach * reach
-        return np.concatenate([rows, extra])
 
     def _stop_rollouts(self) -> None:
         """The stop check's rollouts of every (action, in-place turn) pair from the buffers' measured velocity:
@@ -1232,7 +1224,8 @@ class _ScanLayout:
 
     def __init__(self, n: int, bins: int, angle_min: float, inc: float):
         self.pool = n // bins if n >= bins and n % bins == 0 else 1
-        self.angle_min, self.inc = angle_min, inc  # (the beams' own angles: SafetyShield._hidden_points)
+        self.n, self.angle_min, self.inc = n, angle_min, inc  # (the beams' own angles: beam_unit)
+        self._beam_unit: np.ndarray | None = None
         k = self.pool
         m = n // k
         angle = angle_min + inc * (np.arange(m) * k + 0.5 * (k - 1))
@@ -1250,6 +1243,13 @@ class _ScanLayout:
         self.inner_breaks = self.breaks[1:m]
         self.cols_xy = self.point_cols[:2]
         self.cols_c = self.point_cols[2]
+
+    def beam_unit(self) -> np.ndarray:
+        """(2, beams) -2 (cos, sin) of every beam's own angle (SafetyShield._hidden_points), built when first asked."""
+        if self._beam_unit is None:
+            angle = self.angle_min + self.inc * np.arange(self.n)
+            self._beam_unit = -2.0 * np.stack([np.cos(angle), np.sin(angle)])
+        return self._beam_unit
 
     def rows(self, sel: np.ndarray) -> np.ndarray:
         """(P, 3) C-ordered: the point rows of the sectors ``sel`` (bool mask) selects, for the matrix products

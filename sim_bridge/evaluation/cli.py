@@ -2,7 +2,9 @@
 
 Episode k of env type T with ``--seed S`` is scenario ``make_scenario(T, 1_000_000 + S + k)``; training
 only ever uses scenario seeds below 1_000_000 (see hdlrm.sim_bridge.fast.vec_env.episode_seed), so the two
-never overlap. Every policy sees the same scenarios, so tables compare like with like.
+never overlap. Every policy sees the same scenarios, so tables compare like with like. Two runs' scenario sets
+are disjoint only when their seeds differ by at least the episode count (``--seed 1`` and ``--seed 2`` with
+1000 episodes share 999 scenarios): independent samples need seeds that far apart.
 """
 
 from __future__ import annotations
@@ -229,7 +231,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", required=True, help="dwa | apf | greedy | PATH.onnx")
     p.add_argument("--env-type", default="all", choices=[*ENV_TYPES, "all"], help="world type (default all)")
     p.add_argument("--episodes", type=int, default=100, help="episodes per env type (default 100)")
-    p.add_argument("--seed", type=int, default=0, help="evaluation seed offset S (default 0)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="evaluation seed offset S: episode k is scenario 1_000_000 + S + k, so two runs share "
+                        "scenarios unless their seeds differ by at least --episodes (default 0)")
     p.add_argument("--json", metavar="F", help="write one record per env type, with its per-episode records, "
                    "to F (- = standard output)")
     p.add_argument("--ray", nargs="?", const="local", metavar="ADDRESS",

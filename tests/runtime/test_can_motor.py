@@ -153,6 +153,34 @@ def test_encoder_estimates_give_wheel_odometry(rig):
     assert o.t == clock.t
 
 
+def test_a_non_finite_encoder_estimate_is_malformed_and_odometry_stays_finite(rig):
+    """One nan off the bus used to be integrated into the pose, which then stayed nan (the loop stops on
+    no_odom until a restart): it is counted as malformed and skipped, and the next pair integrates as usual."""
+    motors, nodes, clock = rig
+    motors.start()
+    nodes.send_encoder(0, 0.0)
+    nodes.send_encoder(1, 0.0)
+    motors.feed()
+    g = ROBOT.gear_ratio
+    nodes.axes[0].pos_rev = math.nan
+    nodes.send_encoder(0, 0.0)
+    nodes.axes[1].pos_rev = -g
+    nodes.send_encoder(1, math.inf)
+    clock.t += 0.5
+    motors.feed()
+    o = motors.wheel_odometry()
+    assert o is not None and all(math.isfinite(x) for x in (o.x, o.y, o.yaw, o.v, o.omega))
+    assert motors.health()["nodes"]["left"]["malformed_frames"] == 1
+    assert motors.health()["nodes"]["right"]["malformed_frames"] == 1
+    nodes.axes[0].pos_rev, nodes.axes[1].pos_rev = g, -g  # one wheel revolution forward, as a valid pair
+    nodes.send_encoder(0, 0.0)
+    nodes.send_encoder(1, 0.0)
+    clock.t += 0.5
+    motors.feed()
+    o = motors.wheel_odometry()
+    assert o.x == pytest.approx(2 * math.pi * ROBOT.wheel_radius_m, rel=1e-5)
+
+
 def test_encoder_polling_with_rtr():
     ch = fresh_channel()
     nodes = FakeODrives(ch)

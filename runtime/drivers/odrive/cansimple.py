@@ -17,6 +17,7 @@ bridge, so both sides of the bus share one definition. Frames are python-can :cl
 
 from __future__ import annotations
 
+import math
 import struct
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag
@@ -312,7 +313,12 @@ def encode_encoder_estimates(node_id: int, est: EncoderEstimates) -> can.Message
 
 
 def decode_encoder_estimates(msg: can.Message) -> EncoderEstimates:
-    return EncoderEstimates(*struct.unpack_from("<ff", _payload(msg, Cmd.GET_ENCODER_ESTIMATES, 8)))
+    """Position (rev) and velocity (rev/s). A nan or inf is a malformed frame: integrated, one such value would
+    leave the odometry nan for good (every later pose derives from it)."""
+    est = EncoderEstimates(*struct.unpack_from("<ff", _payload(msg, Cmd.GET_ENCODER_ESTIMATES, 8)))
+    if not (math.isfinite(est.pos_rev) and math.isfinite(est.vel_rev_s)):
+        raise OdriveFrameError(f"GET_ENCODER_ESTIMATES: non-finite estimate ({est.pos_rev}, {est.vel_rev_s})")
+    return est
 
 
 def encode_set_controller_mode(node_id: int, control_mode: int, input_mode: int) -> can.Message:

@@ -306,7 +306,11 @@ def test_cansimple_round_trip(node: int, vel: float, ff: float, state: int, err:
     hb = od.Heartbeat(err, state & 0xFF, 0, True)
     assert parsed(od.encode_heartbeat(node, hb)) == hb
     est = od.EncoderEstimates(_f32(pos), _f32(vel))
-    assert parsed(od.encode_encoder_estimates(node, est)) == est
+    if math.isfinite(est.pos_rev) and math.isfinite(est.vel_rev_s):
+        assert parsed(od.encode_encoder_estimates(node, est)) == est
+    else:  # an infinite estimate is a malformed frame (it would leave the integrated odometry non-finite)
+        with pytest.raises(od.OdriveFrameError):
+            parsed(od.encode_encoder_estimates(node, est))
     cm = parsed(od.encode_set_controller_mode(node, mode, imode))
     assert (cm.control_mode, cm.input_mode) == (mode, imode)
     sdo = parsed(od.encode_txsdo(node, ep, value))

@@ -26,6 +26,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hdlrm.runtime.config import RuntimeConfig
+from hdlrm.runtime.drivers.base import WheelOdometry
 from hdlrm.runtime.control.shield import (
     MAX_TRACKED_SEGMENTS,
     SafetyShield,
@@ -450,6 +451,13 @@ def test_the_loop_feeds_the_shield_no_nan_wheel_odometry(tmp_path: Any) -> None:
             r.nodes.send_encoder(n, math.nan)
         r.clock.t += 0.03
         r.loop.tick()
+        # the driver refuses the nan frames (malformed, counted); the loop goes on with the last valid estimate
+        assert all(h["malformed_frames"] == 1 for h in r.loop.motors.health()["nodes"].values())
+        res = r.loop.on_scan(scan_msg())
+        assert res.v == 0.4 and not res.reasons
+        # a driver that hands out a non-finite estimate all the same: no odometry, the cycle stops
+        bad = WheelOdometry(0.0, 0.0, 0.0, math.nan, 0.0, r.clock.t)
+        r.loop.motors.wheel_odometry = lambda: bad
         res = r.loop.on_scan(scan_msg())
         assert res.reasons == ["no_odom"] and (res.v, res.omega) == (0.0, 0.0)
         assert r.loop.status()["rejected_by_kind"].get("scan/cycle_error", 0) == 0

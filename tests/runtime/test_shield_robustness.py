@@ -26,7 +26,6 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hdlrm.runtime.config import RuntimeConfig
-from hdlrm.runtime.drivers.base import WheelOdometry
 from hdlrm.runtime.control.shield import (
     MAX_TRACKED_SEGMENTS,
     SafetyShield,
@@ -34,6 +33,7 @@ from hdlrm.runtime.control.shield import (
     ShieldParams,
     VecShield,
 )
+from hdlrm.runtime.drivers.base import WheelOdometry
 
 ACTIONS = [(0.0, -1.2), (0.0, 1.2)] + [(v, w) for v in (0.2, 0.4, 0.6, 0.8) for w in (-1.2, -0.6, 0.0, 0.6, 1.2)]
 STRAIGHT = ACTIONS.index((0.8, 0.0))

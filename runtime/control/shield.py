@@ -789,7 +789,7 @@ class SafetyShield:
         reach_i = np.minimum(r - 0.01, self._reach_static)  # > 0: r >= robot_radius_m >= 0.01
         rows[:, 2] = r2 - reach_i * reach_i
         stop_rows = rows.copy()  # the stop check's reach (as _stop_admissible's for the sectors' points)
-        reach_i = np.minimum(np.maximum(r - 0.01, np.minimum(r - 1e-6, self._stop_floor)), self._reach_static)
+        reach_i = self._stop_reach(r)
         stop_rows[:, 2] = r2 - reach_i * reach_i
         return rows, stop_rows
 
@@ -818,28 +818,34 @@ class SafetyShield:
         neg = self._stop_neg.take(idx, axis=1).reshape(-1)  # (take: a fifth of fancy indexing's cost here)
         # only points within the farthest stop point + reach_s can violate (a point's reach is at most reach_s)
         sel = np.flatnonzero(near & (rf < self._stop_cull))
+        rows = self._no_rows
         if len(sel):
             rows = g.point_cols.take(sel, axis=1).T.copy()  # (P, 3), as g.rows
             r = rf.take(sel)
-            reach = np.minimum(np.maximum(r - 0.01, np.minimum(r - 1e-6, self._stop_floor)), self._reach_static)
+            reach = self._stop_reach(r)
             last = np.multiply(r, r)  # |p|^2 as the hold check's column has it
             last -= reach * reach
             movers = self._mover_mask()
             rows[:, 2] = last if movers is None else np.where(movers.take(sel), rows[:, 2], last)
-            if self._hidden is not None:
-                rows = np.concatenate([rows, self._hidden[1]])
+        if self._hidden is not None:
+            rows = np.concatenate([rows, self._hidden[1]])
+        if len(rows):
             d2 = np.minimum.reduce(rows @ x1, axis=0)
             viol = np.less(d2, neg).reshape(n_t, n_c, n_b)
             stops = np.logical_or.reduce(viol, axis=0)  # (C, B): this action, then this turn, violates
             np.logical_not(stops, out=stops)
             stops &= self._stop_at_rest[idx]
-        elif self._hidden is not None:
-            d2 = np.minimum.reduce(self._hidden[1] @ x1, axis=0)
-            stops = ~np.logical_or.reduce(np.less(d2, neg).reshape(n_t, n_c, n_b), axis=0)
-            stops &= self._stop_at_rest[idx]
         else:  # nothing within the stops' reach
             stops = self._stop_at_rest[idx]
         ok[idx[np.logical_or.reduce(stops, axis=1)]] = True
+
+    def _stop_reach(self, r: np.ndarray) -> np.ndarray:
+        """The stop check's per-point violation distance (centre) for points at ranges ``r``: the hold check's
+        (margin_m, or 1 cm closer than now) but never below robot_radius_m + stop_floor_m, and for a point already
+        inside that, its present range (it may not come closer at all)."""
+        reach: np.ndarray = np.minimum(np.maximum(r - 0.01, np.minimum(r - 1e-6, self._stop_floor)),
+                                       self._reach_static)
+        return reach
 
     def _stop_rollouts(self) -> None:
         """The stop check's rollouts of every (action, in-place turn) pair from the buffers' measured velocity:

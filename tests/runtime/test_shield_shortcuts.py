@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import importlib.util
 import math
+from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -34,6 +35,16 @@ def _equivalence() -> ModuleType:
 
 EQ = _equivalence()
 SCENES = EQ.scenes()
+def cycles(sh: SafetyShield) -> Iterator[None]:
+    """Run the shield's admissibility check on every scene of the record in turn (resets where the record has
+    them), yielding after each so that a test can inspect the shield's state."""
+    for r, pose, t, v0, w0, reset in SCENES:
+        if reset:
+            sh.reset()
+        sh.admissible(r, -math.pi, 2 * math.pi / r.size, v0, w0, pose, t)
+        yield
+
+
 VARIANTS: list[dict[str, Any]] = [{}, {"moving_rule": "passive"}, {"moving_margin_scale": 0.5}, {"ttc_min_s": 0.5}]
 
 
@@ -41,10 +52,7 @@ VARIANTS: list[dict[str, Any]] = [{}, {"moving_rule": "passive"}, {"moving_margi
 def test_steps_clear_from_the_first_steps_equals_the_whole_horizon(variant: dict[str, Any]) -> None:
     sh = SafetyShield(EQ.ACTIONS, ShieldParams(**variant))
     used = 0
-    for r, pose, t, v0, w0, reset in SCENES:
-        if reset:
-            sh.reset()
-        sh.admissible(r, -math.pi, 2 * math.pi / r.size, v0, w0, pose, t)
+    for _ in cycles(sh):
         if sh._last_near is None:
             continue
         early = sh._steps_clear_early(sh._last_mviol)
@@ -68,10 +76,7 @@ def test_the_per_step_disc_cull_leaves_out_only_discs_that_cannot_violate(varian
     params = ShieldParams(**variant)
     sh = SafetyShield(EQ.ACTIONS, params)
     culled = with_movers = 0
-    for r, pose, t, v0, w0, reset in SCENES:
-        if reset:
-            sh.reset()
-        sh.admissible(r, -math.pi, 2 * math.pi / r.size, v0, w0, pose, t)
+    for _ in cycles(sh):
         if sh._last_movers is None:
             continue
         with_movers += 1
@@ -121,10 +126,7 @@ def test_the_tied_actions_static_clearance_equals_the_whole_tables() -> None:
     sh = SafetyShield(EQ.ACTIONS)
     rng = np.random.default_rng(5)
     used = 0
-    for r, pose, t, v0, w0, reset in SCENES:
-        if reset:
-            sh.reset()
-        sh.admissible(r, -math.pi, 2 * math.pi / r.size, v0, w0, pose, t)
+    for _ in cycles(sh):
         if sh._last_near is None:
             continue
         used += 1

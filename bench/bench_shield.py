@@ -4,14 +4,27 @@
                                  [--repeats K] [--passes P] [--refine R] [--baseline OLD_SHIELD.py]
                                  [--set KEY=VALUE ...] [--baseline-set KEY=VALUE ...]
 
-Scans are cast with the simulator's exact LiDAR (720 beams) at the scenario start and along a straight
-drive, so the moving-obstacle tracker sees real frame-to-frame pedestrian motion. Reports the median, p99
-and max of SafetyShield.select over the cycles, with the shipped policy's 22-entry action table.
+Two sources of cycles (``--source``):
 
-The measured velocity is (0.4 m/s, 0) in every cycle unless ``--velocity-noise`` adds a different offset
-(uniform, +- that many m/s and rad/s) each cycle: the shield reuses its rollouts while the measured velocity
-repeats (a robot at rest; the simulators holding an action at its target speed), which odometry on a robot
-rarely does, so the noisy setting is the runtime's case.
+* ``straight`` (default, the stress set): scans cast with the simulator's exact LiDAR (720 beams) at the
+  scenario start and along a straight 0.4 m/s drive that ignores what is in the way, so the moving-obstacle
+  tracker sees real frame-to-frame pedestrian motion, and many cycles drive into walls (fallbacks) or are
+  cast from inside an obstacle (the in-footprint path), more than a robot meets;
+* ``episodes``: the cycles a robot meets. ``--policy`` (default deploy/policy.onnx) drives episodes of the
+  fast simulator behind the shield (the runtime's one-robot path, ``hdlrm-eval --n-envs 1 --guidance map
+  --shield on``, from scenario ``--seed``), and every call of ``SafetyShield.select`` is recorded: its scan,
+  measured velocity, pose, time and the policy's Q-values. The bench then times those calls with the
+  evaluation's shield parameters (the simulated robot's radius and limits). ``--humans`` sets the crowd
+  size. Episodes run until ``--cycles`` calls are recorded.
+
+Reports the median, p99 and max of SafetyShield.select over the cycles, with the shipped policy's 22-entry
+action table.
+
+With ``straight``, the measured velocity is (0.4 m/s, 0) in every cycle unless ``--velocity-noise`` adds a
+different offset (uniform, +- that many m/s and rad/s) each cycle (with ``episodes``, to the recorded one):
+the shield reuses its rollouts while the measured velocity repeats (a robot at rest; the simulators holding
+an action at its target speed), which odometry on a robot rarely does, so the noisy setting is the runtime's
+case.
 
 ``--repeats K`` (K > 1) separates a cycle's own cost from the machine's scheduling noise: every cycle is run K
 times from the same shield state (the shield's attributes are saved before the cycle and put back before each
@@ -43,7 +56,8 @@ import dataclasses
 import importlib.util
 import sys
 import time
-from typing import Any
+from pathlib import Path
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -55,20 +69,97 @@ from hdlrm.sim_bridge.worlds import make_scenario
 ACTIONS = [(0.0, -1.2), (0.0, 1.2)] + [(v, w) for v in (0.2, 0.4, 0.6, 0.8) for w in (-1.2, -0.6, 0.0, 0.6, 1.2)]
 
 
-def scans(env_type: str, n: int) -> list[tuple[np.ndarray, tuple[float, float, float], float]]:
-    out = []
+REPO = Path(__file__).resolve().parents[1]
+
+
+class Cycle(NamedTuple):
+    """One shield call's inputs; ``new``: the shield's tracks are reset before it (a new episode)."""
+
+    ranges: np.ndarray
+    angle_min: float
+    inc: float
+    v0: float
+    w0: float
+    pose: tuple[float, float, float]
+    t: float
+    q: np.ndarray
+    new: bool
+
+
+def scans(env_type: str, n: int, velocity_noise: float = 0.0) -> list[Cycle]:
+    """The stress set: a straight drive from each scenario's start, 50 cycles a scenario."""
+    rng = np.random.default_rng(0)
+    noise = rng.uniform(-velocity_noise, velocity_noise, (n, 2))
+    q = np.linspace(0, 1, len(ACTIONS))
+    inc = 2 * np.pi / 720
+    out: list[Cycle] = []
     seed = 1_000_000
     while len(out) < n:
         sc = make_scenario(env_type, seed)
         peds = PedestrianModel(sc)
         x, y, yaw = sc.start
         for k in range(50):
+            if len(out) == n:
+                break
             r = cast_lidar(sc, (x, y, yaw), sc.peds.positions, sc.peds.radius)
-            out.append((np.asarray(r, dtype=np.float32), (x, y, yaw), 0.1 * k))
+            i = len(out)
+            out.append(Cycle(np.asarray(r, dtype=np.float32), -np.pi, inc, 0.4 + float(noise[i, 0]),
+                             float(noise[i, 1]), (x, y, yaw), 0.1 * k, q, k == 0))
             peds.step(0.1, (x, y))
             x, y = x + 0.04 * np.cos(yaw), y + 0.04 * np.sin(yaw)
         seed += 1
-    return out[:n]
+    return out
+
+
+def episode_cycles(env_type: str, n: int, policy_path: str, seed: int, humans: int | None,
+                   velocity_noise: float = 0.0) -> tuple[list[Cycle], dict[str, Any], list[tuple[float, float]], str]:
+    """The shield calls of fast-simulator episodes of ``policy_path`` behind the shield (one robot, map
+    guidance), until ``n`` are recorded: (cycles, the evaluation's ShieldParams overrides, the action table,
+    a summary line). ``velocity_noise`` adds a uniform offset to each recorded measured velocity."""
+    from hdlrm.sim_bridge.evaluation.cli import make_eval_policy, run_fast, shield_params, world_overrides
+    from hdlrm.sim_bridge.worlds import default_config
+
+    policy = make_eval_policy(policy_path, env_type, shield=True)
+    cycles: list[Cycle] = []
+    new = [True]
+    select, reset = SafetyShield.select, SafetyShield.reset
+
+    def recording_select(self: SafetyShield, q: np.ndarray, ranges: np.ndarray, angle_min: float, inc: float,
+                         v0: float, w0: float, pose: tuple[float, float, float], t: float) -> Any:
+        cycles.append(Cycle(np.array(ranges, copy=True), float(angle_min), float(inc), float(v0), float(w0),
+                            (float(pose[0]), float(pose[1]), float(pose[2])), float(t), np.array(q, copy=True),
+                            new[0]))
+        new[0] = False
+        return select(self, q, ranges, angle_min, inc, v0, w0, pose, t)
+
+    def recording_reset(self: SafetyShield) -> None:
+        new[0] = True
+        reset(self)
+
+    episodes, next_seed = 0, seed
+    SafetyShield.select, SafetyShield.reset = recording_select, recording_reset  # type: ignore[method-assign]
+    try:
+        while len(cycles) < n:
+            k = max(1, min(50, (n - len(cycles)) // 150 + 1))  # ~150 cycles an episode: a few at a time
+            records, _ = run_fast(policy, env_type, k, next_seed, n_envs=1, guidance="map",
+                                 world_config=world_overrides(env_type, humans))
+            episodes += len(records)
+            next_seed += k
+    finally:
+        SafetyShield.select, SafetyShield.reset = select, reset  # type: ignore[method-assign]
+    cycles = cycles[:n]
+    rng = np.random.default_rng(0)
+    if velocity_noise:
+        noise = rng.uniform(-velocity_noise, velocity_noise, (len(cycles), 2))
+        cycles = [c._replace(v0=c.v0 + float(dv), w0=c.w0 + float(dw)) for c, (dv, dw) in zip(cycles, noise.tolist(),
+                                                                                              strict=True)]
+    p = shield_params(default_config(env_type).robot)
+    over = {"robot_radius_m": p.robot_radius_m, "accel_max_mps2": p.accel_max_mps2,
+            "alpha_max_radps2": p.alpha_max_radps2}
+    actions = [tuple(map(float, a)) for a in policy.meta.actions]
+    info = (f"{episodes} episodes of {Path(policy_path).name} behind the shield from seed {seed}"
+            + (f", {humans} people" if humans is not None else ""))
+    return cycles, over, actions, info
 
 
 def load_shield_class(path: str) -> Any:
@@ -103,8 +194,10 @@ class Timed:
     """One shield version under the bench: per cycle the single-call time, the minimum wall and CPU time over
     all runs of it, and what the cycle did."""
 
-    def __init__(self, cls: Any, params_cls: Any, n: int, overrides: dict[str, Any] | None = None):
-        self.make = lambda: cls(ACTIONS, params_cls(**(overrides or {})))
+    def __init__(self, cls: Any, params_cls: Any, n: int, overrides: dict[str, Any] | None = None,
+                 actions: list[tuple[float, float]] | None = None):
+        table = actions or ACTIONS
+        self.make = lambda: cls(table, params_cls(**(overrides or {})))
         self.sh = self.make()
         self.first = np.zeros(n)  # us: the first run of each cycle (one call, as without --repeats)
         self.wall = np.full(n, np.inf)  # us: the minimum over all runs
@@ -120,8 +213,7 @@ class Timed:
     def save(self) -> None:
         self._saved = dict(self.sh.__dict__)
 
-    def run(self, i: int, again: bool, q: np.ndarray, r: np.ndarray, inc: float, v0: float, w0: float,
-            pose: tuple[float, float, float], t: float) -> None:
+    def run(self, i: int, again: bool, c: Cycle) -> None:
         """Cycle i; ``again``: from the state saved before its first run in this pass (the buffers' contents
         are tagged by _rollout_vw / _traj_vw, which the saved state puts back)."""
         sh = self.sh
@@ -129,7 +221,7 @@ class Timed:
             sh.__dict__.update(self._saved)
         c0 = time.thread_time_ns()
         t0 = time.perf_counter_ns()
-        d = sh.select(q, r, -np.pi, inc, v0, w0, pose, t)
+        d = sh.select(c.q, c.ranges, c.angle_min, c.inc, c.v0, c.w0, c.pose, c.t)
         t1 = time.perf_counter_ns()
         c1 = time.thread_time_ns()
         wall, cpu = (t1 - t0) * 1e-3, (c1 - c0) * 1e-3
@@ -190,6 +282,11 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--cycles", type=int, default=2000)
     ap.add_argument("--env-type", default="dynamic")
+    ap.add_argument("--source", choices=["straight", "episodes"], default="straight",
+                    help="straight: the stress set of straight drives; episodes: a policy's cycles behind the shield")
+    ap.add_argument("--policy", default=str(REPO / "deploy" / "policy.onnx"), help="--source episodes: the policy")
+    ap.add_argument("--seed", type=int, default=60000, help="--source episodes: the first scenario (hdlrm-eval --seed)")
+    ap.add_argument("--humans", type=int, default=None, help="--source episodes: crowd size (hdlrm-eval --humans)")
     ap.add_argument("--velocity-noise", type=float, default=0.0,
                     help="a new measured-velocity offset each cycle, uniform +- this (m/s, rad/s)")
     ap.add_argument("--repeats", type=int, default=1,
@@ -207,42 +304,47 @@ def main() -> None:
     a = ap.parse_args()
     if a.repeats < 1 or a.passes < 1 or a.refine < 0:
         raise SystemExit("bench_shield: --repeats and --passes must be >= 1, --refine >= 0")
-    rng = np.random.default_rng(0)
-    noise = rng.uniform(-a.velocity_noise, a.velocity_noise, (a.cycles, 2))
-    data = scans(a.env_type, a.cycles)
+    if a.cycles < 1:
+        raise SystemExit("bench_shield: --cycles must be >= 1")
+    over: dict[str, Any] = {}
+    actions = ACTIONS
+    if a.source == "episodes":
+        data, over, actions, info = episode_cycles(a.env_type, a.cycles, a.policy, a.seed, a.humans, a.velocity_noise)
+    else:
+        data = scans(a.env_type, a.cycles, a.velocity_noise)
+        info = "straight drives"
     n, k_rep, n_pass = len(data), a.repeats, a.passes
-    versions = {"current": Timed(SafetyShield, ShieldParams, n, overrides(a.set, ShieldParams))}
+    versions = {"current": Timed(SafetyShield, ShieldParams, n, {**over, **overrides(a.set, ShieldParams)}, actions)}
     if a.baseline or a.baseline_set:
         base_cls = load_shield_class(a.baseline) if a.baseline else (SafetyShield, ShieldParams)
-        versions = {"baseline": Timed(*base_cls, n, overrides(a.baseline_set, base_cls[1])), **versions}
+        versions = {"baseline": Timed(*base_cls, n, {**over, **overrides(a.baseline_set, base_cls[1])}, actions),
+                    **versions}
     # each version's decisions against its own one-call-per-cycle run (the repeats must not change them)
     checked = k_rep * n_pass > 1 or a.refine or len(versions) > 1
     refs = {name: tm.make() for name, tm in versions.items()} if checked else {}
-    q = np.linspace(0, 1, len(ACTIONS))
-    inc = 2 * np.pi / 720
     ref_decisions: dict[str, list[tuple[int, bool, bool, int, int]]] = {name: [] for name in refs}
 
     def one_pass(reps: np.ndarray) -> None:
         """The whole sequence on fresh shields (the same states as any pass), cycle i run reps[i] times."""
         for tm in versions.values():
             tm.sh = tm.make()
-            for r, pose, t in data[:50]:
-                tm.sh.select(q, r, -np.pi, inc, 0.4, 0.0, pose, t)
+            for c in data[:50]:  # warm-up (caches, branch paths), then back to an empty state
+                tm.sh.select(c.q, c.ranges, c.angle_min, c.inc, c.v0, c.w0, c.pose, c.t)
             tm.sh.reset()
-        for i, (r, pose, t) in enumerate(data):
-            v0, w0 = 0.4 + float(noise[i, 0]), float(noise[i, 1])
+        for i, c in enumerate(data):
             for tm in versions.values():
-                if t == 0.0:
+                if c.new:
                     tm.sh.reset()
                 tm.save()
             for rep in range(int(reps[i])):  # the versions interleaved, run by run
                 for tm in versions.values():
-                    tm.run(i, rep > 0, q, r, inc, v0, w0, pose, t)
+                    tm.run(i, rep > 0, c)
             for name, ref in refs.items():
                 if len(ref_decisions[name]) == i:
-                    if t == 0.0:
+                    if c.new:
                         ref.reset()
-                    ref_decisions[name].append(decision_key(ref.select(q, r, -np.pi, inc, v0, w0, pose, t)))
+                    ref_decisions[name].append(decision_key(ref.select(c.q, c.ranges, c.angle_min, c.inc, c.v0,
+                                                                       c.w0, c.pose, c.t)))
 
     for _ in range(n_pass):
         one_pass(np.full(n, k_rep))
@@ -254,7 +356,7 @@ def main() -> None:
     for name, tm in versions.items():
         us = tm.first
         label = f" [{name}]" if len(versions) > 1 else ""
-        print(f"shield cycle ({a.env_type}, {n} scans of 720 beams, {len(ACTIONS)} actions, "
+        print(f"shield cycle ({a.env_type}, {info}, {n} scans of {data[0].ranges.size} beams, {len(actions)} actions, "
               f"{ShieldParams().steps} steps, velocity noise {a.velocity_noise:g}){label}: median {np.median(us):.1f} "
               f"us, p99 {np.percentile(us, 99):.1f} us, max {us.max():.1f} us; moving obstacles tracked per cycle: "
               f"{tm.n_moving.sum() / n:.1f}")

@@ -93,6 +93,8 @@ def run_fast(policy: Policy, env_type: str, episodes: int, seed: int = 0, n_envs
                 traces[s]["peds"].append(info["final_peds"][i, :k] if info["done"][i] else sim.peds.pos[i, :k])
                 if info["done"][i]:
                     traces[s]["done"] = True
+                    traces[s]["outcome"] = ("goal" if ep["success"][i] else "collision" if ep["collision"][i]
+                                            else "timeout")
         for i in map(int, np.nonzero(info["done"])[0]):
             s = int(ep["seed"][i])
             if first <= s <= last and s not in records:
@@ -100,7 +102,8 @@ def run_fast(policy: Policy, env_type: str, episodes: int, seed: int = 0, n_envs
                 if progress is not None:
                     progress.update(1)
             start_trace(i)
-    out = {s: {"scenario": t["scenario"], "xy": np.array(t["xy"]), "peds": t["peds"]} for s, t in traces.items()}
+    out = {s: {"scenario": t["scenario"], "xy": np.array(t["xy"]), "peds": t["peds"], "outcome": t.get("outcome")}
+           for s, t in traces.items()}
     warn_fewer_people(env_type, world_config, list(crowd.values()))
     return [records[s] for s in sorted(records)], out
 
@@ -206,12 +209,18 @@ def plot_trajectories(path: Path, traces_by_policy: dict[str, Traces], title: st
                     arr = np.stack(peds)
                     for p in range(arr.shape[1]):
                         ax.plot(arr[:, p, 0], arr[:, p, 1], color="tab:purple", alpha=0.25, lw=0.8)
-            ax.plot(xy[:, 0], xy[:, 1], color=colours[k % len(colours)], lw=2, label=name)
+            colour = colours[k % len(colours)]
+            ax.plot(xy[:, 0], xy[:, 1], color=colour, lw=2, label=name)
+            # how the episode ended, at the path's end: x contact, square timeout (the goal's star is a success)
+            marker = {"collision": "x", "timeout": "s"}.get(str(tr[s].get("outcome")))
+            if marker is not None and len(xy):
+                ax.plot(xy[-1, 0], xy[-1, 1], marker, color=colour, ms=11, mew=2.5, fillstyle="none")
         ax.plot(*sc.start[:2], "go", ms=8)
         ax.plot(*sc.goal, "r*", ms=12)
         ax.add_patch(Circle(sc.goal, sc.goal_tolerance, fill=False, color="r", ls="--"))
         ax.set_aspect("equal")
-        ax.set_title(f"{sc.env_type} seed {s}", fontsize=9)
+        ends = ", ".join(f"{name}: {tr[s].get('outcome') or '?'}" for name, tr in traces_by_policy.items() if s in tr)
+        ax.set_title(f"{sc.env_type} seed {s}\n{ends}", fontsize=8)
         ax.set_xticks([])
         ax.set_yticks([])
     axes[0][0].legend(loc="best", fontsize=8)

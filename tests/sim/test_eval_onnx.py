@@ -39,6 +39,28 @@ def test_eval_cli_with_onnx_and_plot(tmp_path, capsys):
     assert "trajectories written" in capsys.readouterr().out
 
 
+def test_traces_end_with_the_outcome_their_episode_records(tmp_path):
+    """The trajectory plot marks how each traced episode ended; the trace's outcome must be its record's, also
+    for envs that start later episodes (3 traces from 2 envs) and in a crowd where some episodes collide."""
+    from hdlrm.runtime.policies.base import load_policy
+    from hdlrm.sim_bridge.evaluation.cli import world_overrides
+    from hdlrm.sim_bridge.worlds import default_config
+
+    dwa = load_policy("dwa", robot=default_config("circle_crossing").robot)
+    recs, traces = run_fast(dwa, "circle_crossing", 4, seed=0, n_envs=2, trace_seeds=range(3),
+                            world_config=world_overrides("circle_crossing", humans=10))
+    by_seed = {r.seed: r for r in recs}
+    assert len(traces) == 3
+    outcomes = set()
+    for s, tr in traces.items():
+        r = by_seed[s]
+        want = "goal" if r.success else "collision" if r.collision else "timeout"
+        assert tr["outcome"] == want, s
+        assert len(tr["xy"]) == r.frames + 1  # start pose + one per control step
+        outcomes.add(want)
+    assert "collision" in outcomes  # DWA into an invisible crowd: this run checks a collision's marker too
+
+
 def test_bad_model_is_one_line_error(tmp_path, capsys):
     bad = tmp_path / "bad.onnx"
     bad.write_bytes(b"not a model")

@@ -18,9 +18,10 @@ import sys
 import threading
 from collections.abc import Sequence
 from importlib.metadata import entry_points
+from pathlib import Path
 from typing import Any
 
-from hdlrm.runtime.cli_common import add_common_arguments, configure_logging
+from hdlrm.runtime.cli_common import add_common_arguments, check_output_path, configure_logging
 from hdlrm.runtime.config import ConfigError, RuntimeConfig, load_config
 from hdlrm.runtime.contract.errors import HdlrmError, RegistryError, exit_code, one_line, strip_source_paths
 from hdlrm.runtime.policies.base import Policy, load_policy
@@ -116,6 +117,17 @@ def check_model(policy: Any, cfg: RuntimeConfig, name: str) -> None:
     check_model_fits(cfg.robot, meta.actions, getattr(meta, "robot", None), name)
 
 
+def check_output_files(cfg: RuntimeConfig, args: argparse.Namespace) -> None:
+    """The CAN log and the recording, refused here (ConfigError -> exit 2, before any CAN frame) when they
+    cannot be written or would overwrite a file this runtime reads (the model, a config, a key): found at
+    start-up, not as a runtime failure with the motors armed, and never at the cost of the model file."""
+    robot_file = cfg.robot_file and Path(args.config or ".").parent / cfg.robot_file  # relative to the config
+    inputs = [args.model, args.config, cfg.zenoh.config_file, cfg.model.public_key, robot_file or None]
+    check_output_path(cfg.can.log_file or None, "can.log_file (--can-log)", inputs, make_parent=False)
+    check_output_path(cfg.record.path or None, "record.path (--record)", [*inputs, cfg.can.log_file],
+                      make_parent=False)
+
+
 def startup_error_text(e: BaseException) -> str:
     """One line, without the library's source paths ("at /root/.cargo/.../tcp.rs:61.")."""
     text: str = strip_source_paths(e)
@@ -154,6 +166,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     # Everything that can be wrong with the inputs is checked here, before any CAN frame exists.
     try:
         cfg = apply_overrides(load_config(args.config), args)
+        if not args.sim:  # (--sim --record is a folder of episode files: the simulator checks it)
+            check_output_files(cfg, args)
         if args.check_motors and not (0.05 <= args.check_speed <= 5.0 and 0.2 <= args.check_duration <= 10.0):
             raise ConfigError("--check-speed must lie in [0.05, 5] wheel rev/s and --check-duration in [0.2, 10] s")
     except ConfigError as e:

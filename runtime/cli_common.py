@@ -12,12 +12,15 @@ import argparse
 import importlib
 import json
 import logging
+import os
 import sys
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from importlib import metadata
 from pathlib import Path
 from typing import Any, TextIO
+
+from hdlrm.runtime.contract.errors import ConfigError
 
 LOG_FORMAT = "%(asctime)s.%(msecs)03d %(levelname)s %(name)s: %(message)s"
 LOG_DATEFMT = "%Y-%m-%dT%H:%M:%S"
@@ -62,6 +65,40 @@ def configure_logging(args: argparse.Namespace | None = None, default: str = "in
     handler.setFormatter(logging.Formatter(LOG_FORMAT, LOG_DATEFMT))
     root.addHandler(handler)
     root.setLevel(level.upper())
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:  # one of them does not exist: the same file only if the paths resolve alike
+        return a.resolve() == b.resolve()
+
+
+def check_output_path(dest: str | Path | None, flag: str, inputs: Iterable[str | Path | None] = (),
+                      *, make_parent: bool = True) -> None:
+    """Refuse an output file before anything runs (ConfigError, exit 2), instead of failing after the work
+    or destroying what the command reads: ``dest`` is a directory, a folder on its path is a file, a folder
+    is not writable, or it is one of ``inputs`` (the model, config, recording or checkpoint of the same
+    command, which writing would overwrite). With ``make_parent`` False (a service's log or recording) a
+    folder that does not exist is refused too; otherwise the writer makes it. None and ``-`` (standard
+    output) pass."""
+    if dest is None or str(dest) in ("", "-"):
+        return
+    p = Path(dest)
+    if p.is_dir():
+        raise ConfigError(f"{flag} {p} is a directory, not a file")
+    folder = p.parent
+    while not folder.exists() and folder != folder.parent:
+        if not make_parent:
+            raise ConfigError(f"{flag} {p}: folder {p.parent} does not exist")
+        folder = folder.parent
+    if not folder.is_dir():
+        raise ConfigError(f"{flag} {p}: {folder} is a file, not a folder")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise ConfigError(f"{flag} {p}: folder {folder} is not writable")
+    for source in inputs:
+        if source is not None and str(source) not in ("", "-") and _same_file(p, Path(source)):
+            raise ConfigError(f"{flag} {p} is also this command's input {source}: writing would overwrite it")
 
 
 def write_json(dest: str | Path, doc: Any) -> None:

@@ -507,7 +507,8 @@ class RuntimeConfig:
                 )
         _check_topic_names(self)
         if z.config_file and not Path(z.config_file).is_file():
-            raise ConfigError(f"zenoh.config_file '{z.config_file}' does not exist")
+            what = "is a directory, not a file" if Path(z.config_file).is_dir() else "does not exist"
+            raise ConfigError(f"zenoh.config_file '{z.config_file}' {what}")
         for name in ("connect", "listen"):
             for ep in getattr(z, name):
                 if "/" not in ep:

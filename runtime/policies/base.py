@@ -124,7 +124,19 @@ def load_policy(spec: str | Path, *, robot: Any = None, control_period_s: float 
     Raises RegistryError for an unknown name, the factory's own errors (e.g. PolicyLoadError) otherwise.
     """
     name, source = split_spec(spec)
-    factory = load(POLICIES, name, what="policy", hint="install the package that provides it")
+    try:
+        factory = load(POLICIES, name, what="policy", hint="install the package that provides it")
+    except RegistryError:
+        path = Path(str(spec))
+        if source is None and (path.exists() or len(path.parts) > 1 or path.suffix):
+            # a file path, not a policy name: say what is wrong with the file, not "unknown policy"
+            what = "is a directory" if path.is_dir() else "does not exist" if not path.exists() \
+                else "is not an .onnx file"
+            hint = " (a .pt checkpoint: export it first, hdlrm-export CKPT --out policy.onnx)" \
+                if path.suffix == ".pt" else ""
+            raise RegistryError(f"model {spec} {what}: --model takes an exported .onnx file or a policy "
+                                f"name{hint}") from None
+        raise
     if not callable(factory):
         raise RegistryError(f"hdlrm.policies entry '{name}' is not callable")
     policy = factory(source, robot=robot, control_period_s=control_period_s)

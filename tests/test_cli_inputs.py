@@ -81,3 +81,66 @@ def test_runtime_zenoh_config_that_is_a_directory(tmp_path: Path, capsys: pytest
     model = write_policy(tmp_path / "p.onnx")
     assert runtime_cli.main(["--model", str(model), "--zenoh-config", str(tmp_path)]) == 2
     _one_line_error(capsys.readouterr().err, "is a directory")  # was "does not exist"
+
+
+# --- hdlrm-sim and hdlrm-runtime --sim ----------------------------------------------------------------------
+
+SIM_BAD = [
+    (["--seed", "-5"], "--seed must be >= 0"),  # ran training scenarios 999995..
+    (["--seed", str(2**64)], "--seed must be <= 2**62"),  # OverflowError traceback
+    (["--physics-hz", "inf"], "--physics-hz = inf"),  # OverflowError traceback
+    (["--physics-hz", "nan"], "--physics-hz = nan"),
+    (["--sensor-hz", "0"], "--sensor-hz = 0"),  # ValueError traceback (--sim)
+]
+
+
+@pytest.mark.parametrize("extra, says", [
+    *SIM_BAD,
+    (["--rate", "nan"], "--rate must be >= 0 and finite"),  # ran as fast as it could
+    (["--camera-hz", "nan"], "--camera-hz = nan"),  # ran
+    (["--namespace", "a b"], "not a valid ROS namespace"),  # ValueError traceback
+    (["--json", "{tmp}"], "is a directory"),  # found only after every episode
+    (["--record", "{tmp}/a_file"], "is a file, not a folder"),  # FileExistsError traceback
+    (["--write-runtime-config", "{tmp}"], "is a directory"),  # IsADirectoryError traceback
+    (["--listen", "foo"], "not of the form proto/address"),  # exit 1
+])
+def test_sim_refuses_bad_arguments_with_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                              extra: list[str], says: str) -> None:
+    pytest.importorskip("pybullet")
+    from hdlrm.sim_bridge.bullet.cli import main as sim_main
+
+    (tmp_path / "a_file").write_text("keep")
+    argv = ["--no-wait", "--episodes", "1", *(a.format(tmp=tmp_path) for a in extra)]
+    if "--listen" not in extra:
+        argv += ["--listen", "tcp/127.0.0.1:0"]
+    assert sim_main(argv) == 2
+    _one_line_error(capsys.readouterr().err, says)
+    assert (tmp_path / "a_file").read_text() == "keep"
+
+
+def test_sim_write_runtime_config_makes_its_folder(tmp_path: Path) -> None:
+    pytest.importorskip("pybullet")
+    from hdlrm.runtime.config import load_config
+    from hdlrm.sim_bridge.bullet.cli import main as sim_main
+
+    out = tmp_path / "new" / "sim.toml"
+    assert sim_main(["--write-runtime-config", str(out)]) == 0  # was FileNotFoundError
+    assert load_config(out).can.interface == "zenoh"
+
+
+@pytest.mark.parametrize("extra, says", [
+    *SIM_BAD,
+    (["--json", "{tmp}"], "is a directory"),  # IsADirectoryError after every episode
+    (["--json", "{model}"], "would overwrite"),
+    (["--record", "{model}"], "names a folder"),
+])
+def test_runtime_sim_refuses_bad_arguments_before_the_first_episode(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: list[str], says: str) -> None:
+    pytest.importorskip("pybullet")
+    model = write_policy(tmp_path / "p.onnx")
+    before = Path(model).read_bytes()
+    argv = ["--model", str(model), "--sim", "--episodes", "1",
+            *(a.format(tmp=tmp_path, model=model) for a in extra)]
+    assert runtime_cli.main(argv) == 2
+    _one_line_error(capsys.readouterr().err, says)
+    assert Path(model).read_bytes() == before

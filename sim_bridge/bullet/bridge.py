@@ -21,6 +21,7 @@ import can
 import numpy as np
 
 from hdlrm.runtime.config import TopicsConfig
+from hdlrm.runtime.contract.errors import ConfigError
 from hdlrm.runtime.contract.model_meta import ImageSpec
 from hdlrm.runtime.contract.robot import RobotDescription
 from hdlrm.runtime.ros2.messages import (
@@ -132,6 +133,23 @@ class EpisodeMonitor:
         return self.result
 
 
+#: pybullet steps faster than this cannot keep real time (and 1e12 Hz would never end an episode).
+MAX_PHYSICS_HZ = 10_000.0
+
+
+def check_sim_rates(physics_hz: float, sensor_hz: float, camera_hz: float = 10.0,
+                    names: tuple[str, str, str] = ("--physics-hz", "--sensor-hz", "--camera-hz")) -> None:
+    """Raise ConfigError unless 0 < sensor_hz <= physics_hz <= MAX_PHYSICS_HZ and 0 < camera_hz <=
+    physics_hz, all finite (nan passed every comparison's negation and ran; inf overflowed a step count)."""
+    p, s, c = names
+    if not (math.isfinite(physics_hz) and 0 < physics_hz <= MAX_PHYSICS_HZ):
+        raise ConfigError(f"{p} = {physics_hz:g} is outside its range (0, {MAX_PHYSICS_HZ:g}]")
+    if not (math.isfinite(sensor_hz) and 0 < sensor_hz <= physics_hz):
+        raise ConfigError(f"{s} = {sensor_hz:g} is outside its range (0, {p} = {physics_hz:g}]")
+    if not (math.isfinite(camera_hz) and 0 < camera_hz <= physics_hz):
+        raise ConfigError(f"{c} = {camera_hz:g} is outside its range (0, {p} = {physics_hz:g}]")
+
+
 class BridgeSim:
     """A pybullet robot whose two wheels are driven by simulated ODrives on ``bus``; sim time only."""
 
@@ -148,8 +166,7 @@ class BridgeSim:
         camera_hz: float = 10.0,
         lidar_noise: bool = True,
     ):
-        if sensor_hz <= 0 or physics_hz < sensor_hz:
-            raise ValueError("need 0 < sensor_hz <= physics_hz")
+        check_sim_rates(physics_hz, sensor_hz, camera_hz)
         self.world = BulletWorld(scenario, physics_hz=physics_hz, camera=camera, lidar_noise=lidar_noise)
         # the ODrives sit on the bus as the runtime's robot description says (node ids, directions, gear);
         # the physics is the scenario's robot (the same description unless a test moves the node ids)

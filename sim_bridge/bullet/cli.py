@@ -16,6 +16,7 @@ time limit; then the next evaluation scenario is loaded. At the end the hdlrm-ev
 from __future__ import annotations
 
 import argparse
+import math
 import signal
 import sys
 import time
@@ -26,15 +27,16 @@ from typing import Any
 
 import can
 
-from hdlrm.runtime.cli_common import add_common_arguments, configure_logging, write_json
+from hdlrm.runtime.cli_common import add_common_arguments, check_output_path, configure_logging, write_json
 from hdlrm.runtime.config import RuntimeConfig, TopicsConfig
 from hdlrm.runtime.contract.config_loader import to_toml
-from hdlrm.runtime.contract.errors import HdlrmError, exit_code, one_line
+from hdlrm.runtime.contract.errors import ConfigError, HdlrmError, exit_code, one_line, strip_source_paths
 from hdlrm.runtime.contract.model_meta import ImageSpec
+from hdlrm.runtime.ros2.keys import qualified_topic
 from hdlrm.runtime.transport.zenoh_transport import ZenohTransport
-from hdlrm.sim_bridge.bullet.bridge import BridgeSim, ZenohSensorPublisher
+from hdlrm.sim_bridge.bullet.bridge import BridgeSim, ZenohSensorPublisher, check_sim_rates
 from hdlrm.sim_bridge.bullet.sim_in_the_loop import episode_line
-from hdlrm.sim_bridge.fast.vec_env import episode_seed
+from hdlrm.sim_bridge.fast.vec_env import episode_seed, eval_seed_error
 from hdlrm.sim_bridge.task.metrics import EpisodeRecord, format_table, min_ped_distance, summarise
 from hdlrm.sim_bridge.worlds import ENV_TYPES, default_config, make_scenario
 
@@ -172,18 +174,39 @@ def serve(bridge: BridgeSim, pub: ZenohSensorPublisher, env_type: str, seed: int
     return records
 
 
+def argument_check(args: argparse.Namespace) -> None:
+    """Everything wrong with the command line, before the Zenoh session opens (ConfigError, exit 2): a nan
+    --rate or rate used to run, a negative --seed ran training scenarios, a huge one, an infinite rate, a bad
+    namespace or an unwritable --json / --record / --write-runtime-config ended in a traceback (--json after
+    every episode had run)."""
+    if args.episodes < 0 or not (math.isfinite(args.rate) and args.rate >= 0):
+        raise ConfigError(f"--episodes and --rate must be >= 0 and finite (got {args.episodes}, {args.rate:g})")
+    check_sim_rates(args.physics_hz, args.sensor_hz, args.camera_hz)
+    bad = eval_seed_error(args.seed)
+    if bad is not None:
+        raise ConfigError(bad)
+    try:
+        qualified_topic("scan", args.namespace)
+    except ValueError as e:
+        raise ConfigError(f"--namespace '{args.namespace}' is not a valid ROS namespace ({e})") from None
+    check_output_path(args.json, "--json")
+    check_output_path(args.write_runtime_config, "--write-runtime-config")
+    if args.record is not None and args.record.exists() and not args.record.is_dir():
+        raise ConfigError(f"--record {args.record} is a file, not a folder (one MCAP per episode goes there)")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     configure_logging(args)
-    if args.episodes < 0 or args.rate < 0:
-        print("hdlrm-sim: --episodes and --rate must be >= 0", file=sys.stderr)
-        return 2
-    if not (0 < args.sensor_hz <= args.physics_hz) or args.camera_hz <= 0:
-        print("hdlrm-sim: need 0 < --sensor-hz <= --physics-hz and --camera-hz > 0", file=sys.stderr)
+    try:
+        argument_check(args)
+    except ConfigError as e:
+        print(f"hdlrm-sim: {one_line(e)}", file=sys.stderr)
         return 2
     listen = args.listen or ([] if args.connect else [DEFAULT_LISTEN])
     if args.write_runtime_config:
         connect = (args.listen or [DEFAULT_LISTEN])[0]
+        args.write_runtime_config.parent.mkdir(parents=True, exist_ok=True)  # as --json makes its folder
         args.write_runtime_config.write_text(
             runtime_config_toml(args.env_type, args.can_interface, args.can_channel, connect)
         )
@@ -195,8 +218,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         transport = ZenohTransport(args.connect or [], listen, key_style=args.key_style,
                                    namespace=args.namespace).open()
     except Exception as e:  # zenoh's errors are one line
-        print(f"hdlrm-sim: cannot open Zenoh session (listen {listen}, connect {args.connect}): {e}", file=sys.stderr)
-        return 1
+        # a malformed or busy endpoint: this machine's configuration, nothing ran (as hdlrm-runtime: exit 2)
+        print(f"hdlrm-sim: cannot open Zenoh session (listen {listen}, connect {args.connect}): "
+              f"{strip_source_paths(e)}", file=sys.stderr)
+        return 2
     bus = bridge = None
     records: list[EpisodeRecord] = []
     try:
@@ -218,6 +243,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                         args.record, transport)
     except (KeyboardInterrupt, _Stop):
         print("hdlrm-sim: stopped", file=sys.stderr)
+    except can.CanInterfaceNotImplementedError as e:  # --can-interface names no python-can interface
+        print(f"hdlrm-sim: CAN {args.can_interface}:{args.can_channel}: {one_line(e)}", file=sys.stderr)
+        return 2
     except can.CanError as e:
         print(f"hdlrm-sim: CAN {args.can_interface}:{args.can_channel}: {e}", file=sys.stderr)
         return 1

@@ -31,6 +31,7 @@ from typing import Any
 
 import can
 
+from hdlrm.runtime.cli_common import check_output_path, write_json
 from hdlrm.runtime.config import ConfigError, RuntimeConfig, load_config
 from hdlrm.runtime.contract.errors import HdlrmError, exit_code
 from hdlrm.runtime.contract.robot import RobotDescription
@@ -39,12 +40,13 @@ from hdlrm.runtime.drivers.odrive.diff_drive import DiffDriveMotors
 from hdlrm.runtime.policies.base import Policy, load_policy
 from hdlrm.sim_bridge.bullet.bridge import (
     BridgeSim,
+    check_sim_rates,
     goal_message,
     image_messages,
     odom_message,
     scan_message,
 )
-from hdlrm.sim_bridge.fast.vec_env import episode_seed
+from hdlrm.sim_bridge.fast.vec_env import episode_seed, eval_seed_error
 from hdlrm.sim_bridge.task.metrics import EpisodeRecord, format_table, min_ped_distance, path_efficiency, summarise
 from hdlrm.sim_bridge.worlds import ENV_TYPES, Scenario, default_config, make_scenario
 
@@ -311,6 +313,20 @@ def _average(rows: list[dict[str, Any]], label: str, seed: int) -> dict[str, Any
     return avg(rows, label, seed)
 
 
+def sim_argument_check(sim: argparse.Namespace, cfg: RuntimeConfig, inputs: Sequence[Any]) -> None:
+    """``--sim``'s own options, refused before the first episode (ConfigError, exit 2): a seed outside the
+    evaluation scenarios, rates pybullet cannot run, a --json that cannot be written (it failed after every
+    episode had run) or would overwrite an input, a --record folder that is a file."""
+    bad = eval_seed_error(sim.seed)
+    if bad is not None:
+        raise ConfigError(bad)
+    check_sim_rates(sim.physics_hz, sim.sensor_hz)
+    check_output_path(sim.json, "--json", inputs)
+    record = cfg.record.path
+    if record and Path(record).exists() and not Path(record).is_dir():
+        raise ConfigError(f"--record {record} is a file: with --sim it names a folder (one MCAP per episode)")
+
+
 def run_from_runtime_cli(args: argparse.Namespace, argv: Sequence[str] = ()) -> int:
     """Entry point ``hdlrm.sim_backends:pybullet``. ``args``: the runtime's parsed CLI (its ``policy`` and
     ``runtime_config`` already loaded and checked, or ``model`` / ``config`` paths); ``argv``: what it did not
@@ -325,14 +341,16 @@ def run_from_runtime_cli(args: argparse.Namespace, argv: Sequence[str] = ()) -> 
     types = list(ENV_TYPES) if sim.env_type == "all" else [sim.env_type]
     try:
         base = getattr(args, "runtime_config", None) or load_config(getattr(args, "config", None))
+        sim_argument_check(sim, base, [args.model, getattr(args, "config", None)])
         policy = getattr(args, "policy", None) or load_policy(args.model, robot=default_config(types[0]).robot)
     except (ConfigError, HdlrmError) as e:
         print(f"hdlrm-runtime: error: {e}", file=sys.stderr)
         return exit_code(e)
     label = Path(args.model).stem
+    text = sys.stderr if str(sim.json) == "-" else sys.stdout  # --json -: standard output holds the JSON alone
     guidance = sim_guidance(sim.guidance, base)
     print(f"sim-in-the-loop: {policy.describe()}; pybullet {sim.physics_hz:g} Hz physics, "
-          f"{sim.sensor_hz:g} Hz sensors, virtual CAN, guidance {guidance}", flush=True)
+          f"{sim.sensor_hz:g} Hz sensors, virtual CAN, guidance {guidance}", file=text, flush=True)
     rows, extra_cols = [], {}
     kw = dict(physics_hz=sim.physics_hz, sensor_hz=sim.sensor_hz, lidar_noise=not sim.no_lidar_noise,
               enforce_deadline=getattr(args, "budget_ms", None) is not None, guidance=guidance)
@@ -341,17 +359,17 @@ def run_from_runtime_cli(args: argparse.Namespace, argv: Sequence[str] = ()) -> 
     for t in types:
         recs, stats = run_episodes(
             policy, t, sim.episodes, sim.seed, base,
-            on_episode=lambda k, r: print(episode_line(k, sim.episodes, r), flush=True), **kw,
+            on_episode=lambda k, r: print(episode_line(k, sim.episodes, r), file=text, flush=True), **kw,
         )
         if stats.get("latency"):
             print(f"runtime ({t}): latency {json.dumps(stats['latency'])}; "
-                  f"safety stops {json.dumps(stats.get('safety_stops'))}", flush=True)
+                  f"safety stops {json.dumps(stats.get('safety_stops'))}", file=text, flush=True)
         rows.append(summarise(recs, label, t, sim.seed))
         extra_cols[t] = {"min_ped_distance": min_ped_distance(recs)}
     if len(rows) > 1:
         rows.append(_average(rows, label, sim.seed))
-    print(format_table(rows, extra_cols))
+    print(format_table(rows, extra_cols), file=text)
     if sim.json:
-        sim.json.write_text(json.dumps([r for r in rows if r["env_type"] != "average"], indent=2) + "\n")
-        print(f"wrote {sim.json}")
+        write_json(sim.json, [r for r in rows if r["env_type"] != "average"])
+        print(f"wrote {sim.json}", file=text)
     return 0

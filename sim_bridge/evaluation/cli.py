@@ -26,9 +26,9 @@ from hdlrm.runtime.control.shield import ShieldedPolicy, ShieldParams, params_fr
 from hdlrm.runtime.policies.base import Policy, load_policy
 from hdlrm.runtime.registry import SIM_BACKENDS, load
 from hdlrm.sim_bridge.fast.guidance import GUIDANCE_MODES, SimGuidance, SimGuidanceConfig, for_model
-from hdlrm.sim_bridge.fast.vec_env import VecNavSim, episode_seed
+from hdlrm.sim_bridge.fast.vec_env import MAX_EVAL_SEED, VecNavSim, episode_seed, eval_seed_error  # noqa: F401
 from hdlrm.sim_bridge.task.metrics import EpisodeRecord, format_table, min_ped_distance, summarise
-from hdlrm.sim_bridge.worlds import ENV_TYPES, EVAL_SEED_OFFSET, Scenario, WorldConfig, default_config
+from hdlrm.sim_bridge.worlds import ENV_TYPES, Scenario, WorldConfig, default_config
 
 #: A trace: scenario seed -> {"scenario": Scenario, "xy": (T, 2) robot path, "peds": per-step (P, 2) positions}
 Traces = dict[int, dict[str, Any]]
@@ -283,7 +283,6 @@ def make_eval_policy(spec: str, env_type: str, shield: bool = False) -> Policy:
 
 #: The largest ``--seed``: the simulators keep scenario seeds (1e6 + S + k, k also counting the episodes a
 #: vectorised simulator starts past the last one it needs) in int64 arrays; 2**62 leaves that headroom.
-MAX_EVAL_SEED = 2**62
 
 
 def argument_error(args: argparse.Namespace) -> str | None:
@@ -296,10 +295,8 @@ def argument_error(args: argparse.Namespace) -> str | None:
         return "--episodes must be >= 1"
     if args.n_envs < 1:
         return "--n-envs must be >= 1"
-    if args.seed < 0:
-        return f"--seed must be >= 0 (evaluation scenarios are {EVAL_SEED_OFFSET:_} + S + k; below are training's)"
-    if args.seed > MAX_EVAL_SEED:
-        return f"--seed must be <= 2**62 = {MAX_EVAL_SEED} (scenario seeds are int64)"
+    if eval_seed_error(args.seed) is not None:
+        return eval_seed_error(args.seed)
     if args.record is not None and args.backend != "loop":
         return "--record needs --backend loop (the runtime path that makes the messages)"
     if args.record is not None and args.record.exists() and not args.record.is_dir():

@@ -58,6 +58,20 @@ CLASS_RGB = CLASS_RGB_255 / 255.0  # the same colours in 0..1 (pybullet's visual
 StepResult = tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]
 
 
+#: The largest evaluation seed offset: scenario seeds (EVAL_SEED_OFFSET + S + k) are int64 arrays.
+MAX_EVAL_SEED = 2**62
+
+
+def eval_seed_error(seed: int, flag: str = "--seed") -> str | None:
+    """Why ``seed`` cannot be an evaluation seed offset S (scenarios EVAL_SEED_OFFSET + S + k), or None: a
+    negative S runs training scenarios; one above MAX_EVAL_SEED overflows the int64 scenario seeds."""
+    if seed < 0:
+        return f"{flag} must be >= 0 (evaluation scenarios are {EVAL_SEED_OFFSET:_} + S + k; below are training's)"
+    if seed > MAX_EVAL_SEED:
+        return f"{flag} must be <= 2**62 = {MAX_EVAL_SEED} (scenario seeds are int64)"
+    return None
+
+
 def episode_seed(split: str, seed: int, k: int) -> int:
     """Scenario seed of the k-th episode started. Training seeds stay below EVAL_SEED_OFFSET."""
     if split == "train":

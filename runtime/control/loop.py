@@ -199,6 +199,7 @@ class ControlLoop:
         self.estop_authority = EstopAuthority(s.estop_release_sources)
         self._last_estop_frames: float | None = None
         self.last_scan_t: float | None = None
+        self._last_scan_stamp: float | None = None  # its header stamp (s since the epoch), for use_header_stamps
         self.scans = 0
         #: latest camera frames, converted and checked on arrival: "depth" (H, W) metres, "color" (H, W, 3)
         self.images: dict[str, tuple[np.ndarray, float]] = {}
@@ -508,6 +509,7 @@ class ControlLoop:
             if n_invalid > self.inputs.scan_max_invalid_fraction * len(cleaned):
                 reasons.append(StopReason.INVALID_SCAN)
             self.last_scan_t = now
+            self._last_scan_stamp = scan.header.stamp.to_sec()
             self.scans += 1
             self._zero_sent_for_stale = False
             if self._history_reset:
@@ -548,6 +550,8 @@ class ControlLoop:
                 self._zero_sent_for_stale = True
             elif stalled:
                 self._stop_now(StopReason.STALL, now)
+            elif moving and (why := self._stale_while_moving(now)) is not None:
+                self._stop_now(why, now)
         with self._estop_lock:  # a release between the check and the frames must not be undone
             if self.estop_active and self.estop_by_odrive:
                 if self._last_estop_frames is None or now - self._last_estop_frames >= self.cfg.safety.estop_repeat_s:
@@ -612,6 +616,27 @@ class ControlLoop:
                 self._gap_until = None
                 return False
             return True
+
+    def _stale_while_moving(self, now: float) -> StopReason | None:
+        """Why the command being driven on must stop at ``now`` although its scan arrived less than the stale
+        period ago: its odometry went stale, or (inputs.use_header_stamps) the scan's header stamp did. Without
+        this check in the tick, the wheels kept the command until the scan's *arrival* went stale: up to twice
+        the stale period on inputs older than it."""
+        stamp = self._last_scan_stamp
+        if self.inputs.use_header_stamps and stamp is not None and self._stamp_stale(stamp):
+            return StopReason.STALE_SCAN
+        return self._odom_stop(self._current_odom(), now)
+
+    def _odom_stop(self, odom: _Odom | None, now: float) -> StopReason | None:
+        """Why ``odom`` cannot be driven on at ``now`` (none; older than the stale period; with
+        inputs.use_header_stamps, a stale header stamp), or None. The scan cycle and the watchdog tick both ask."""
+        if odom is None:
+            return StopReason.NO_ODOM
+        if is_stale(now, odom.t, self.stale_s):
+            return StopReason.STALE_ODOM
+        if self.inputs.use_header_stamps and not self.use_wheel_odom and self._stamp_stale(odom.stamp):
+            return StopReason.STALE_ODOM
+        return None
 
     def _stamp_stale(self, stamp_s: float) -> bool:
         """inputs.use_header_stamps: a header stamp older than the stale period, or as far in the future."""
@@ -695,12 +720,10 @@ class ControlLoop:
         if not self.motors.bus_ok:
             reasons.append(StopReason.CAN_BUS)
         odom = self._current_odom()
-        if odom is None:
-            reasons.append(StopReason.NO_ODOM)
-        elif is_stale(now, odom.t, self.stale_s):
-            reasons.append(StopReason.STALE_ODOM)
-        elif self.inputs.use_header_stamps and not self.use_wheel_odom and self._stamp_stale(odom.stamp):
-            reasons.append(StopReason.STALE_ODOM)
+        # judged when the command goes out, not when the scan arrived: a scan that waited in a queue must not
+        # make odometry look fresh that is older than the stale period by the time the command is sent
+        if (odom_stop := self._odom_stop(odom, max(now, self.clock()))) is not None:
+            reasons.append(odom_stop)
         if self._stalled(now, odom):
             reasons.append(StopReason.STALL)
         goal = self._goal_in_odom(now)

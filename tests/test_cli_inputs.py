@@ -144,3 +144,62 @@ def test_runtime_sim_refuses_bad_arguments_before_the_first_episode(
     assert runtime_cli.main(argv) == 2
     _one_line_error(capsys.readouterr().err, says)
     assert Path(model).read_bytes() == before
+
+
+# --- hdlrm-train ------------------------------------------------------------------------------------------
+
+TRAIN_CONFIG = Path(__file__).resolve().parents[1] / "training" / "configs" / "hdlrm.toml"
+
+
+@pytest.mark.parametrize("override, says", [
+    ("lr=inf", "lr must be finite"),  # trained (to nan weights)
+    ("reward_success_bonus=nan", "reward_success_bonus must be finite"),  # trained
+    ("control_period_s=0", "control_period_s must be in [0.01, 1]"),  # trained a model no runtime takes
+    ("per_alpha=-1", "per_alpha >= 0"),  # trained
+    ("adam_eps=-1", "adam_eps"),  # ValueError traceback from torch.optim once training started
+    ("huber_delta=0", "huber_delta"),  # RuntimeError traceback at the first gradient step
+    ("log_every=0", "log_every must be >= 1"),  # ZeroDivisionError traceback
+    ("eval_episodes=0", "eval_episodes must be >= 1"),  # trained, validating on no episodes
+    ("scan_feat=0", "scan_feat must be >= 1"),  # trained a zero-width network
+])
+def test_train_refuses_bad_overrides_before_training(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                     override: str, says: str) -> None:
+    pytest.importorskip("torch")
+    from hdlrm.training.cli import train_main
+
+    out = tmp_path / "run"
+    assert train_main(["--config", str(TRAIN_CONFIG), "--out", str(out), "--set", override]) == 2
+    _one_line_error(capsys.readouterr().err, "hdlrm-train: error: ", says)
+    assert not out.exists()
+
+
+def test_train_out_that_is_a_file_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("torch")
+    from hdlrm.training.cli import train_main
+
+    a_file = tmp_path / "policy.onnx"
+    a_file.write_text("keep")
+    for out in (a_file, a_file / "run"):  # FileExistsError / NotADirectoryError tracebacks
+        assert train_main(["--config", str(TRAIN_CONFIG), "--out", str(out)]) == 2
+        _one_line_error(capsys.readouterr().err, "is a file, not a run folder")
+    assert a_file.read_text() == "keep"
+
+
+@pytest.mark.parametrize("checkpoint", [None, b"", b"PK\x03\x04 truncated"])
+def test_train_resume_without_a_usable_checkpoint_exits_2_and_keeps_the_run(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], tiny_cfg, checkpoint: bytes | None) -> None:
+    pytest.importorskip("torch")
+    from hdlrm.training.cli import train_main
+
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "config.toml").write_text(tiny_cfg.to_toml())
+    (run / "progress.csv").write_text("step,sr\n100,0.5\n")
+    if checkpoint is not None:
+        (run / "checkpoints" / "latest.pt").write_bytes(checkpoint)
+    assert train_main(["--out", str(run), "--resume", "--no-tensorboard", "--no-progress"]) == 2
+    # missing: trained again from step 0 and truncated progress.csv; corrupt: a torch/pickle traceback
+    err = capsys.readouterr().err  # (a corrupt one is found after the config's one-line description)
+    assert "Traceback" not in err and err.strip().splitlines()[-1].startswith("hdlrm-train: error: --resume: ")
+    assert ("not found" if checkpoint is None else "not a usable checkpoint") in err
+    assert (run / "progress.csv").read_text() == "step,sr\n100,0.5\n"

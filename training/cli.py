@@ -62,6 +62,9 @@ def _resume_config(args: argparse.Namespace, out: Path) -> tuple[HDLRMConfig, li
     saved = out / "config.toml"
     if not saved.is_file():
         raise ConfigError(f"--resume: {saved} not found (is {out} a run directory?)")
+    latest = out / "checkpoints" / "latest.pt"
+    if not latest.is_file():  # training used to start again from step 0 and truncate progress.csv
+        raise ConfigError(f"--resume: {latest} not found: nothing to continue (drop --resume to start afresh)")
     asked = bool(args.config or args.set or args.seed is not None)
     if asked and not args.change_config:
         raise ConfigError("--resume continues with the run's saved config; add --change-config to change it "
@@ -92,10 +95,21 @@ def _train_seeds(args: argparse.Namespace) -> int:
     return 0
 
 
+def run_dir_check(out: Path) -> None:
+    """--out must be (or become) a folder: a file there, or a file on its path, was a traceback after the
+    config had been read (FileExistsError / NotADirectoryError)."""
+    for p in (out, *out.parents):
+        if p.exists():
+            if not p.is_dir():
+                raise ConfigError(f"--out {out}: {p} is a file, not a run folder")
+            return
+
+
 def train_main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     configure_logging(args)
     try:
+        run_dir_check(Path(args.out))
         if args.seeds:
             return _train_seeds(args)
         if args.sweep or args.ray:
@@ -146,6 +160,9 @@ def train_main(argv: list[str] | None = None) -> int:
     old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         st = trainer.train(resume=args.resume)
+    except HdlrmError as e:  # a --resume checkpoint that does not load (nothing written yet): exit 2
+        print(f"hdlrm-train: error: {one_line(e)}", file=sys.stderr)
+        return exit_code(e)
     finally:
         for s, h in old.items():
             signal.signal(s, h)

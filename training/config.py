@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from hdlrm.runtime.config import MAX_CONTROL_PERIOD_S, MIN_CONTROL_PERIOD_S
 from hdlrm.runtime.contract import config_loader
 from hdlrm.runtime.contract.config_loader import parse_override
 from hdlrm.runtime.contract.errors import ConfigError
@@ -194,6 +195,23 @@ class HDLRMConfig:
                 raise ConfigError(msg)
 
         need(0 <= self.seed < 1_000_000, f"seed must be in [0, 1_000_000) (got {self.seed})")
+        for f in dataclasses.fields(self):  # nan passes every "x > 0" check's negation; inf trains to nan
+            value = getattr(self, f.name)
+            need(not (isinstance(value, float) and not math.isfinite(value)), f"{f.name} must be finite (got {value})")
+        need(MIN_CONTROL_PERIOD_S <= self.control_period_s <= MAX_CONTROL_PERIOD_S,
+             f"control_period_s must be in [{MIN_CONTROL_PERIOD_S:g}, {MAX_CONTROL_PERIOD_S:g}] s, the runtime's "
+             f"range for a model (got {self.control_period_s})")
+        for name in ("torch_threads", "eval_every", "eval_episodes", "log_every", "checkpoint_every", "scan_feat",
+                     "state_feat", "image_feat", "z_dim", "head_hidden"):
+            need(getattr(self, name) >= 1, f"{name} must be >= 1 (got {getattr(self, name)})")
+        need(all(c >= 1 for c in self.conv_channels), f"conv_channels must all be >= 1 (got {self.conv_channels})")
+        need(self.image_size >= 8, f"image_size must be >= 8 (got {self.image_size})")
+        need(self.adam_eps > 0 and self.huber_delta > 0 and self.per_eps > 0,
+             f"adam_eps, huber_delta and per_eps must be > 0 (got {self.adam_eps}, {self.huber_delta}, {self.per_eps})")
+        need(self.max_grad_norm >= 0, f"max_grad_norm must be >= 0, 0 = off (got {self.max_grad_norm})")
+        need(self.per_alpha >= 0 and 0 <= self.per_beta_start <= 1 and 0 <= self.per_beta_end <= 1,
+             f"need per_alpha >= 0 and per_beta_start, per_beta_end in [0, 1] (got {self.per_alpha}, "
+             f"{self.per_beta_start}, {self.per_beta_end})")
         need(self.n_envs >= 1, "n_envs must be >= 1")
         need(len(self.env_types) >= 1, "env_types must name at least one environment type")
         from hdlrm.sim_bridge.worlds import env_types as registered
@@ -226,7 +244,8 @@ class HDLRMConfig:
              f"shield_override_mode must be 'terminal' or 'relative' (got '{self.shield_override_mode}')")
         need(self.image in ("", "depth", "rgbd"), f"image must be '', 'depth' or 'rgbd' (got '{self.image}')")
         need(0 < self.gamma < 1, "gamma must be in (0, 1)")
-        need(self.lr > 0 and self.batch_size >= 1, "lr > 0 and batch_size >= 1")
+        need(self.lr > 0, f"lr must be > 0 (got {self.lr})")
+        need(self.batch_size >= 1, f"batch_size must be >= 1 (got {self.batch_size})")
         need(0 < self.tau <= 1, "tau must be in (0, 1]")
         need(self.target_update_period >= 1, "target_update_period must be >= 1")
         need(self.n_step >= 1, "n_step must be >= 1")
@@ -237,7 +256,8 @@ class HDLRMConfig:
         need(0 <= self.eps_end <= self.eps_start <= 1, "need 0 <= eps_end <= eps_start <= 1")
         need(0 < self.eps_decay_fraction <= 1, "eps_decay_fraction must be in (0, 1]")
         need(self.train_freq >= 1 and self.gradient_steps >= 0, "train_freq >= 1, gradient_steps >= 0")
-        need(self.total_steps >= 1 and self.learning_starts >= 0, "total_steps >= 1, learning_starts >= 0")
+        need(self.total_steps >= 1 and self.learning_starts >= 0,
+             f"need total_steps >= 1 and learning_starts >= 0 (got {self.total_steps}, {self.learning_starts})")
         need(self.head_activation in ("relu", "elu", "silu"), f"head_activation '{self.head_activation}' unknown")
         need(len(self.conv_channels) >= 1, "conv_channels needs at least one layer")
         need(self.eval_seed + 100_000 <= 1_000_000, "eval_seed must leave room below 1_000_000")

@@ -14,6 +14,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import os
+import pickle
 import random
 import subprocess
 import sys
@@ -28,7 +29,7 @@ import numpy as np
 import torch
 
 from hdlrm.runtime.cli_common import Progress
-from hdlrm.runtime.contract.errors import ConfigError
+from hdlrm.runtime.contract.errors import ConfigError, ModelError, one_line
 from hdlrm.training.buffers import NStepAccumulator, UniformReplay, make_replay
 from hdlrm.training.config import HDLRMConfig
 from hdlrm.training.dqn import DQNAgent
@@ -213,9 +214,13 @@ class Trainer:
         path = self.ckpt_dir / "latest.pt"
         if not path.exists():
             return False
-        d = torch.load(path, weights_only=False)
-        self.agent.load_state_dict(d["agent"])
-        self.state = TrainState(**d["train_state"])
+        try:
+            d = torch.load(path, weights_only=False)
+            self.agent.load_state_dict(d["agent"])
+            self.state = TrainState(**d["train_state"])
+        except (RuntimeError, EOFError, KeyError, TypeError, pickle.UnpicklingError) as e:
+            # before anything is written: the run's files stay as they were (exit 2)
+            raise ModelError(f"--resume: {path} is not a usable checkpoint: {one_line(e, 160)}") from None
         self.state.resumes += 1
         self.rng.bit_generator.state = d["rng"]
         torch.set_rng_state(d["torch_rng"])

@@ -203,3 +203,49 @@ def test_train_resume_without_a_usable_checkpoint_exits_2_and_keeps_the_run(
     assert "Traceback" not in err and err.strip().splitlines()[-1].startswith("hdlrm-train: error: --resume: ")
     assert ("not found" if checkpoint is None else "not a usable checkpoint") in err
     assert (run / "progress.csv").read_text() == "step,sr\n100,0.5\n"
+
+
+# --- hdlrm-export -----------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("extra, says", [
+    (["--tolerance", "nan"], "--tolerance must be a finite number > 0"),  # exported: nan passed the parity check
+    (["--tolerance", "inf"], "--tolerance must be a finite number > 0"),  # exported unchecked
+    (["--tolerance", "-1"], "--tolerance must be a finite number > 0"),  # refused only after the export
+    (["--seed", "-5"], "--seed must be in [0, "),  # numpy ValueError traceback
+    (["--out", "{tmp}"], "is a directory"),  # IsADirectoryError after the export, a whole .tmp model left
+    (["--out", "{ckpt}"], "would overwrite"),  # the checkpoint was replaced by the ONNX model
+    ([], "--out is required"),  # exit 1
+    (["--observations", "10"], "--observations must be >= 1000"),  # exit 1
+])
+def test_export_refuses_bad_arguments_with_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                  extra: list[str], says: str) -> None:
+    pytest.importorskip("torch")
+    from hdlrm.training.export import main as export_main
+
+    ckpt = tmp_path / "best.pt"
+    ckpt.write_bytes(b"checkpoint")
+    argv = [str(ckpt), *(a.format(tmp=tmp_path, ckpt=ckpt) for a in extra)]
+    if "--out" not in extra and extra:
+        argv += ["--out", str(tmp_path / "p.onnx")]
+    assert export_main(argv) == 2
+    _one_line_error(capsys.readouterr().err, "hdlrm-export: error: ", says)
+    assert ckpt.read_bytes() == b"checkpoint" and sorted(p.name for p in tmp_path.iterdir()) == ["best.pt"]
+
+
+@pytest.mark.parametrize("what, says", [
+    ("missing", "not found"),  # FileNotFoundError traceback (--restamp)
+    ("garbage", "is not an ONNX model"),  # exit 1
+    ("checkpoint_missing", "checkpoint"),  # exit 1
+])
+def test_export_bad_input_files_are_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                           what: str, says: str) -> None:
+    pytest.importorskip("torch")
+    from hdlrm.training.export import main as export_main
+
+    (tmp_path / "garbage.onnx").write_bytes(b"\x08\x07garbage" * 20)
+    argv = {"missing": ["--restamp", str(tmp_path / "nope.onnx")],
+            "garbage": ["--restamp", str(tmp_path / "garbage.onnx")],
+            "checkpoint_missing": [str(tmp_path / "nope.pt"), "--out", str(tmp_path / "p.onnx")]}[what]
+    assert export_main(argv) == 2
+    _one_line_error(capsys.readouterr().err, says)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import math
 import pickle
 import sys
 import tempfile
@@ -26,8 +27,8 @@ import onnx
 import onnxruntime as ort
 import torch
 
-from hdlrm.runtime.cli_common import add_common_arguments, configure_logging
-from hdlrm.runtime.contract.errors import ExportError, HdlrmError, exit_code, one_line
+from hdlrm.runtime.cli_common import add_common_arguments, check_output_path, configure_logging
+from hdlrm.runtime.contract.errors import ExportError, ExportInputError, HdlrmError, exit_code, one_line
 from hdlrm.runtime.contract.model_integrity import executable_bytes, model_sha256, stamp
 from hdlrm.runtime.contract.model_meta import (
     INPUT_IMAGE,
@@ -51,6 +52,8 @@ OPSET = 17
 #: Observations for the parity check / calibration come from this seed range (training range, apart from
 #: training episodes and validation).
 RECORD_SEED = 950_000
+#: The largest --seed (the simulator's scenario seeds are int64).
+MAX_RECORD_SEED = 2**62
 
 
 @dataclass
@@ -72,14 +75,14 @@ class Parity:
 def load_checkpoint(path: str | Path) -> tuple[HDLRMConfig, HDLRMNet, dict[str, Any]]:
     p = Path(path)
     if not p.is_file():
-        raise ExportError(f"checkpoint not found: {p}")
+        raise ExportInputError(f"checkpoint {p} {'is a directory' if p.is_dir() else 'not found'}")
     try:
         d = torch.load(p, map_location="cpu", weights_only=False)
         cfg = HDLRMConfig.from_dict(d["config"])
         net = build_network(cfg)
         net.load_state_dict(d["agent"]["online"])
     except (KeyError, RuntimeError, ValueError, EOFError, pickle.UnpicklingError, ConfigError) as e:
-        raise ExportError(f"{p} is not a usable hdlrm checkpoint: {' '.join(str(e).split())[:200]}") from None
+        raise ExportInputError(f"{p} is not a usable hdlrm checkpoint: {' '.join(str(e).split())[:200]}") from None
     net.eval()
     return cfg, net, dict(d.get("provenance", {}))
 
@@ -194,6 +197,17 @@ def trained_robot_record(cfg: HDLRMConfig) -> dict[str, float]:
     return out
 
 
+def write_atomically(dst: Path, data: bytes) -> None:
+    """``dst`` holds ``data`` whole or is left as it was: written beside it and renamed; a failed rename
+    (a folder in the way) removes the complete-looking ``.tmp`` model it used to leave behind."""
+    tmp = dst.with_suffix(dst.suffix + ".tmp")
+    try:
+        tmp.write_bytes(data)
+        tmp.replace(dst)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def attach_metadata(model_bytes: bytes, meta_for_digest: Any) -> tuple[bytes, str]:
     """Digest the graph of the serialized model, add the metadata with both digests (digest version 2:
     model_sha256 covers the metadata too, hdlrm.runtime.contract.model_integrity), re-serialize; check
@@ -214,18 +228,20 @@ def restamp(path: str | Path, out: str | Path | None = None) -> PolicyMetadata:
     """Re-stamp an exported model with digest version 2 (weights + metadata), no retraining: the weights
     digest must still match (a tampered model is refused), and every executable byte stays identical."""
     src = Path(path)
+    if not src.is_file():
+        raise ExportInputError(f"--restamp: {src} {'is a directory' if src.is_dir() else 'not found'}")
     data = src.read_bytes()
     try:
         model = onnx.load_from_string(data)
     except Exception as e:  # noqa: BLE001 - protobuf DecodeError and friends
-        raise ExportError(f"{src} is not an ONNX model: {one_line(e)}") from None
+        raise ExportInputError(f"{src} is not an ONNX model: {one_line(e)}") from None
     props = [(p.key, p.value) for p in model.metadata_props]
     raw = dict(props).get(METADATA_KEY)
     if raw is None:
-        raise ExportError(f"{src} has no '{METADATA_KEY}' metadata")
+        raise ExportInputError(f"{src} has no '{METADATA_KEY}' metadata")
     meta = PolicyMetadata.from_json(raw)
     if meta.weights_sha256.lower() != weights_sha256(data):
-        raise ExportError(
+        raise ExportInputError(
             f"{src}: weights sha256 does not match its metadata (changed after export); refusing to re-stamp"
         )
     del model.metadata_props[:]
@@ -240,9 +256,7 @@ def restamp(path: str | Path, out: str | Path | None = None) -> PolicyMetadata:
     if executable_bytes(final) != executable_bytes(data) or weights_sha256(final) != meta.weights_sha256:
         raise ExportError(f"{src}: re-serialization changed the model's executable bytes; refusing")
     dst = Path(out) if out is not None else src
-    tmp = dst.with_suffix(dst.suffix + ".tmp")
-    tmp.write_bytes(final)
-    tmp.replace(dst)
+    write_atomically(dst, final)
     return stamped
 
 
@@ -277,9 +291,7 @@ def export_policy(
     final, digest = attach_metadata(raw, lambda d: build_metadata(cfg, d, prov))
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(out.suffix + ".tmp")
-    tmp.write_bytes(final)
-    tmp.replace(out)
+    write_atomically(out, final)
     return parity, digest
 
 
@@ -343,6 +355,32 @@ def export_int8(
     return parity
 
 
+def argument_check(args: argparse.Namespace) -> None:
+    """The command line, refused before any work (ExportInputError, exit 2): a --tolerance of nan or inf
+    passed every parity check (nan > tol is false), a negative one failed only after the export, a negative
+    --seed was a numpy traceback, and --out could overwrite the checkpoint it was exporting."""
+    if args.restamp:
+        check_output_path(args.out, "--out")  # (default: in place, by design)
+        return
+    if not args.out:
+        raise ExportInputError("--out is required")
+    if args.observations < 1000:
+        raise ExportInputError("--observations must be >= 1000")
+    if (args.checkpoint is None) == (args.from_sb3 is None):
+        raise ExportInputError("give either a checkpoint or --from-sb3 ZIP")
+    if not (math.isfinite(args.tolerance) and args.tolerance > 0):
+        raise ExportInputError(f"--tolerance must be a finite number > 0 (got {args.tolerance:g})")
+    if not 0 <= args.seed <= MAX_RECORD_SEED:
+        raise ExportInputError(f"--seed must be in [0, {MAX_RECORD_SEED}] (got {args.seed})")
+    inputs = [args.checkpoint, args.from_sb3, args.task_config]
+    try:
+        check_output_path(args.out, "--out", inputs)
+        if args.int8:
+            check_output_path(Path(args.out).with_suffix(".int8.onnx"), "--int8 output", inputs)
+    except ConfigError as e:
+        raise ExportInputError(str(e)) from None
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="hdlrm-export", description="Export an hdlrm-train checkpoint to a checked ONNX policy."
@@ -362,17 +400,12 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     configure_logging(args, default="warning")
     try:
+        argument_check(args)
         if args.restamp:
             meta = restamp(args.restamp, args.out)
             print(f"re-stamped {args.out or args.restamp}: weights sha256 {meta.weights_sha256}, "
                   f"model sha256 {meta.model_sha256} (digest version {meta.digest_version})")
             return 0
-        if not args.out:
-            raise ExportError("--out is required")
-        if args.observations < 1000:
-            raise ExportError("--observations must be >= 1000")
-        if (args.checkpoint is None) == (args.from_sb3 is None):
-            raise ExportError("give either a checkpoint or --from-sb3 ZIP")
         net: QNet
         if args.from_sb3:
             from hdlrm.training.sb3 import load_sb3_dqn

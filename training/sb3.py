@@ -14,7 +14,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from hdlrm.runtime.contract.errors import ExportError, one_line
+from hdlrm.runtime.contract.errors import ExportInputError, one_line
 from hdlrm.training.config import HDLRMConfig
 
 #: The config ``gym.make("hdlrm/Nav-v0")`` defaults to (tests/sim/test_gym_env.py checks they agree).
@@ -40,26 +40,26 @@ def load_sb3_dqn(path: str | Path, config: str | Path | None = None) -> tuple[HD
     try:
         from stable_baselines3 import DQN
     except ImportError:
-        raise ExportError("--from-sb3 needs stable-baselines3: pip install 'hdlrm[sb3]'") from None
+        raise ExportInputError("--from-sb3 needs stable-baselines3: pip install 'hdlrm[sb3]'") from None
     p = Path(path)
     if not p.is_file():
-        raise ExportError(f"SB3 model not found: {p}")
+        raise ExportInputError(f"SB3 model not found: {p}")
     cfg = HDLRMConfig.from_toml(config or SHIPPED_CONFIG)
     try:
         model = DQN.load(str(p), device="cpu")
     except Exception as e:  # noqa: BLE001 - SB3/zip/pickle raise many types; the message is what matters
-        raise ExportError(f"{p} is not a loadable SB3 DQN model: {one_line(e, 200)}") from None
+        raise ExportInputError(f"{p} is not a loadable SB3 DQN model: {one_line(e, 200)}") from None
     spaces = getattr(model.observation_space, "spaces", None)
     if spaces is None or set(spaces) != {"scan", "state"}:
-        raise ExportError(f"{p}: expected Dict observations with 'scan' and 'state' (LiDAR models), "
+        raise ExportInputError(f"{p}: expected Dict observations with 'scan' and 'state' (LiDAR models), "
                           f"got {model.observation_space}")
     want_scan = (cfg.scan_history, cfg.scan_beams)
     if tuple(spaces["scan"].shape) != want_scan or tuple(spaces["state"].shape) != (5,):
-        raise ExportError(f"{p}: observation shapes scan {tuple(spaces['scan'].shape)}, state "
+        raise ExportInputError(f"{p}: observation shapes scan {tuple(spaces['scan'].shape)}, state "
                           f"{tuple(spaces['state'].shape)} do not match the task config (scan {want_scan}, state (5,))")
     n_actions = int(getattr(model.action_space, "n", -1))
     if n_actions != len(cfg.actions):
-        raise ExportError(f"{p}: {n_actions} actions, but the task config's table has {len(cfg.actions)}")
+        raise ExportInputError(f"{p}: {n_actions} actions, but the task config's table has {len(cfg.actions)}")
     net = SB3QNetwork(model.q_net)
     net.eval()
     cfg.model_name = f"sb3-dqn-{p.stem}"

@@ -61,6 +61,13 @@ class ExportError(HdlrmError, RuntimeError):
     exit_status = EXIT_FAILURE
 
 
+class ExportInputError(ExportError, ModelError):
+    """What hdlrm-export was handed cannot be exported (no checkpoint, not a checkpoint or an ONNX model, a
+    model for another task, bad arguments): bad input, found before anything is written."""
+
+    exit_status = EXIT_BAD_INPUT
+
+
 class SimError(HdlrmError, RuntimeError):
     """A simulator or evaluation backend failed, or is unavailable for the request."""
 

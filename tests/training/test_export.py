@@ -84,9 +84,9 @@ def test_parity_check_catches_argmax_flip(tiny_cfg):
 def test_bad_checkpoint_is_a_clear_error(tmp_path, capsys):
     bad = tmp_path / "x.pt"
     bad.write_bytes(b"not a checkpoint")
-    assert export.main([str(bad), "--out", str(tmp_path / "p.onnx")]) == 1
+    assert export.main([str(bad), "--out", str(tmp_path / "p.onnx")]) == 2  # bad input (was 1)
     assert "not a usable hdlrm checkpoint" in capsys.readouterr().err
-    assert export.main([str(tmp_path / "missing.pt"), "--out", str(tmp_path / "p.onnx")]) == 1
+    assert export.main([str(tmp_path / "missing.pt"), "--out", str(tmp_path / "p.onnx")]) == 2
 
 
 def test_rgbd_model_exports(tiny_cfg, tmp_path):

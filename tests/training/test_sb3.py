@@ -58,7 +58,7 @@ def test_from_sb3_rejects_a_model_for_another_task(tmp_path, capsys):
     model = _dqn(env)
     zip_path = tmp_path / "two_actions.zip"
     model.save(zip_path)
-    assert export.main(["--from-sb3", str(zip_path), "--out", str(tmp_path / "x.onnx")]) == 1  # ExportError
+    assert export.main(["--from-sb3", str(zip_path), "--out", str(tmp_path / "x.onnx")]) == 2  # ExportInputError
     assert "2 actions, but the task config's table has 22" in capsys.readouterr().err
     assert not (tmp_path / "x.onnx").exists()
 

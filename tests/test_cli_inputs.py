@@ -249,3 +249,50 @@ def test_export_bad_input_files_are_exit_2(tmp_path: Path, capsys: pytest.Captur
             "checkpoint_missing": [str(tmp_path / "nope.pt"), "--out", str(tmp_path / "p.onnx")]}[what]
     assert export_main(argv) == 2
     _one_line_error(capsys.readouterr().err, says)
+
+
+# --- hdlrm-sign -------------------------------------------------------------------------------------------
+
+
+def test_sign_generate_never_replaces_a_key_and_keeps_the_private_key_private(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("cryptography")
+    from hdlrm.runtime.contract.model_integrity import main as sign_main
+
+    priv, pub = tmp_path / "k.pem", tmp_path / "k.pub"
+    assert sign_main(["--generate", str(priv), str(pub)]) == 0
+    assert priv.stat().st_mode & 0o077 == 0  # was 0644: readable by every user of the signing machine
+    capsys.readouterr()
+    first = priv.read_bytes()
+    model = write_policy(tmp_path / "p.onnx")
+    for argv in (["--generate", str(priv), str(tmp_path / "other.pub")],  # replaced the trusted key pair
+                 ["--generate", str(model), str(tmp_path / "k2.pub")],  # replaced the model by a key
+                 ["--generate", str(tmp_path / "k3.pem"), str(tmp_path / "k3.pem")]):  # public over private
+        assert sign_main(argv) == 2
+        _one_line_error(capsys.readouterr().err, "hdlrm-sign: error: --generate: ")
+    assert priv.read_bytes() == first and not (tmp_path / "k3.pem").exists()
+    assert not (tmp_path / "other.pub").exists() and not (tmp_path / "k2.pub").exists()
+
+
+@pytest.mark.parametrize("content, says", [
+    (b"", "is empty"),
+    (b"PK\x03\x04" + b"\x00" * 40, "is not an ONNX model"),  # a .pt checkpoint (a zip) was signed
+    (b"[control]\nbudget_ms = 5\n", "is not an ONNX model"),
+])
+def test_sign_refuses_a_file_that_is_no_onnx_model(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                   content: bytes, says: str) -> None:
+    pytest.importorskip("cryptography")
+    from hdlrm.runtime.contract.model_integrity import main as sign_main
+
+    priv = tmp_path / "k.pem"
+    assert sign_main(["--generate", str(priv), str(tmp_path / "k.pub")]) == 0
+    capsys.readouterr()
+    target = tmp_path / "best.pt"
+    target.write_bytes(content)
+    assert sign_main([str(target), "--key", str(priv)]) == 2
+    _one_line_error(capsys.readouterr().err, says)
+    assert not (tmp_path / "best.pt.sig").exists()
+    model = write_policy(tmp_path / "p.onnx")
+    assert sign_main([str(model), "--key", str(priv)]) == 0  # a real model still signs
+    assert sign_main([str(model), "--key", str(target)]) == 2  # a key that is no PEM names the file
+    assert f"--key {target} is not" in capsys.readouterr().err

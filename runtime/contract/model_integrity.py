@@ -29,13 +29,14 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from hdlrm.runtime.cli_common import add_common_arguments, configure_logging
-from hdlrm.runtime.contract.errors import ModelError
+from hdlrm.runtime.contract.errors import ModelError, one_line
 from hdlrm.runtime.contract.model_meta import top_level_fields
 
 DIGEST_VERSION = 2
@@ -127,12 +128,34 @@ def sign_model(model: str | Path, private_key: str | Path) -> Path:
     from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
     from cryptography.hazmat.primitives.serialization import load_pem_private_key
 
-    key = load_pem_private_key(Path(private_key).read_bytes(), password=None)
+    data = Path(model).read_bytes()
+    check_is_onnx(data, str(model))
+    try:
+        key = load_pem_private_key(Path(private_key).read_bytes(), password=None)
+    except (ValueError, TypeError) as e:  # the library's text names neither the file nor what it wanted
+        raise IntegrityError(f"--key {private_key} is not an unencrypted PEM private key "
+                             f"({one_line(e, 120)})") from None
     if not isinstance(key, Ed25519PrivateKey):
         raise IntegrityError(f"{private_key}: not an Ed25519 private key")
     out = signature_path(model)
-    out.write_bytes(key.sign(Path(model).read_bytes()))
+    out.write_bytes(key.sign(data))
     return out
+
+
+_GRAPH_FIELD = 7
+
+
+def check_is_onnx(data: bytes, what: str) -> None:
+    """Raise IntegrityError unless ``data`` parses as a protobuf with an ONNX graph: a signature over an
+    empty file, a checkpoint or a config is a signed mistake (hdlrm-sign signed all of them)."""
+    if not data:
+        raise IntegrityError(f"{what} is empty, not an ONNX model")
+    try:
+        fields = {f for f, *_ in top_level_fields(data, IntegrityError)}
+    except IntegrityError as e:
+        raise IntegrityError(f"{what} is not an ONNX model ({e})") from None
+    if _GRAPH_FIELD not in fields:
+        raise IntegrityError(f"{what} is not an ONNX model (no graph)")
 
 
 def generate_keypair(private_out: str | Path, public_out: str | Path) -> None:
@@ -140,11 +163,27 @@ def generate_keypair(private_out: str | Path, public_out: str | Path) -> None:
     from cryptography.hazmat.primitives import serialization
     from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
+    priv, pub = Path(private_out), Path(public_out)
+    if priv.resolve() == pub.resolve():
+        raise IntegrityError(f"--generate: the private and the public key would both be {priv}")
+    for p in (priv, pub):  # an existing key may be the one every robot trusts: never replaced silently
+        if p.exists():
+            raise IntegrityError(f"--generate: {p} already exists (remove it first to make a new key pair)")
     key = Ed25519PrivateKey.generate()
-    Path(private_out).write_bytes(key.private_bytes(
-        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()))
-    Path(public_out).write_bytes(key.public_key().public_bytes(
-        serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo))
+    private_pem = key.private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
+    public_pem = key.public_key().public_bytes(
+        serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo)
+    # the private key readable by its owner only (it was 0644 under the usual umask), created, never truncated
+    fd = os.open(priv, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "wb") as f:
+        f.write(private_pem)
+    try:
+        with open(pub, "xb") as f:
+            f.write(public_pem)
+    except OSError:
+        priv.unlink()  # no half pair: a private key whose public half was never written
+        raise
 
 
 # --- the start-up check ----------------------------------------------------------------------------------
@@ -212,7 +251,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         elif not args.generate:
             p.error("give a model to sign or --generate")
     except (OSError, ValueError, ModelError, ImportError) as e:
-        print(f"hdlrm-sign: error: {e}", file=sys.stderr)
+        print(f"hdlrm-sign: error: {one_line(e)}", file=sys.stderr)
         return 2
     return 0
 

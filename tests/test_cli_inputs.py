@@ -296,3 +296,73 @@ def test_sign_refuses_a_file_that_is_no_onnx_model(tmp_path: Path, capsys: pytes
     assert sign_main([str(model), "--key", str(priv)]) == 0  # a real model still signs
     assert sign_main([str(model), "--key", str(target)]) == 2  # a key that is no PEM names the file
     assert f"--key {target} is not" in capsys.readouterr().err
+
+
+# --- hdlrm-replay and hdlrm-dataset -------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def episode(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """One short recorded sim-in-the-loop episode (decisions, labels, outcome) and the model that drove it."""
+    pytest.importorskip("pybullet")
+    pytest.importorskip("mcap")
+    from helpers.greedy_policy import build as build_greedy
+
+    from hdlrm.sim_bridge.bullet.sim_in_the_loop import SimInTheLoop
+    from hdlrm.sim_bridge.worlds.scenario import EVAL_SEED_OFFSET, WorldConfig, make_scenario
+
+    d = tmp_path_factory.mktemp("episode")
+    model = build_greedy(d / "greedy.onnx")
+    cfg = WorldConfig(env_type="semi", width=(8.0, 8.0), height=(8.0, 8.0), start_goal_distance=(2.0, 2.5))
+    with SimInTheLoop(model, lidar_noise=False, record_dir=d / "episodes") as sil:
+        sil.run_episode(make_scenario("semi", EVAL_SEED_OFFSET + 11, cfg))
+    (recording,) = sorted((d / "episodes").glob("*.mcap"))
+    return {"dir": d / "episodes", "file": recording, "model": Path(model)}
+
+
+def test_replay_refuses_a_json_over_its_inputs_before_replaying(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], episode: dict[str, Path]) -> None:
+    from hdlrm.runtime.recording.replay import main as replay_main
+
+    rec, model = episode["file"], episode["model"]
+    before = rec.read_bytes(), model.read_bytes()
+    for dest, says in ((rec, "would overwrite"),  # the recording was replaced by the report
+                       (model, "would overwrite"),
+                       (tmp_path, "is a directory")):  # IsADirectoryError after the whole replay
+        assert replay_main([str(rec), "--model", str(model), "--json", str(dest)]) == 2
+        _one_line_error(capsys.readouterr().err, "hdlrm-replay: error: --json ", says)
+    assert (rec.read_bytes(), model.read_bytes()) == before
+    assert replay_main([str(rec), "--model", str(tmp_path / "nope.onnx")]) == 2
+    _one_line_error(capsys.readouterr().err, "--model", "not found")  # was "recorded model ... is not here"
+    assert replay_main([str(rec), "--json", str(tmp_path / "new" / "r.json")]) == 0  # the good path still works
+    assert (tmp_path / "new" / "r.json").stat().st_size > 0
+
+
+def test_dataset_skips_files_that_are_no_episodes_and_guards_its_json(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], episode: dict[str, Path]) -> None:
+    import json
+    import shutil
+
+    from hdlrm.sim_bridge.recording.cli import main as dataset_main
+
+    ds = tmp_path / "ds"
+    ds.mkdir()
+    shutil.copy(episode["file"], ds / "ep.mcap")
+    (ds / "empty.mcap").write_bytes(b"")
+    shutil.copy(episode["model"], ds / "model.mcap")  # a model renamed .mcap
+    out = tmp_path / "s.json"
+    assert dataset_main(["summary", str(ds), "--json", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "skipped 2 file(s) that are no episode recordings" in err  # were 2 episodes of env type '?'
+    doc = json.loads(out.read_text())
+    assert doc["rows"][-1]["episodes"] == 1 and len(doc["skipped"]) == 2
+    before = (ds / "ep.mcap").read_bytes()
+    for argv in (["summary", str(ds), "--json", str(ds / "ep.mcap")],  # a recording was overwritten
+                 ["summary", str(ds), "--json", str(tmp_path)],  # IsADirectoryError after the work
+                 ["evaluate", str(ds), "--model", str(episode["model"]), "--json", str(episode["model"])]):
+        assert dataset_main(argv) == 2
+        _one_line_error(capsys.readouterr().err, "hdlrm-dataset: error: --json ")
+    assert (ds / "ep.mcap").read_bytes() == before
+    (ds / "ep.mcap").unlink()
+    assert dataset_main(["summary", str(ds)]) == 2
+    _one_line_error(capsys.readouterr().err, "is an episode recording")

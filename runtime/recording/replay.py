@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from hdlrm.runtime.cli_common import add_common_arguments, configure_logging, write_json
+from hdlrm.runtime.cli_common import add_common_arguments, check_output_path, configure_logging, write_json
 from hdlrm.runtime.config import RuntimeConfig, config_from_dict
 from hdlrm.runtime.contract.errors import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_OK, HdlrmError, one_line
 from hdlrm.runtime.control.loop import ControlLoop, CycleResult
@@ -388,6 +388,9 @@ def replay(paths: Sequence[str | Path], model: str | Path | None = None) -> dict
     from hdlrm.runtime.policies.onnx_q import OnnxPolicy
 
     rec = load_recording(paths)
+    if model is not None and not Path(model).is_file():  # was "recorded model 'X' is not here: pass --model"
+        what = "is a directory" if Path(model).is_dir() else "not found"
+        raise RecordingError(f"--model {model} {what} (hdlrm-replay replays through an .onnx model file)")
     path = model or rec.metadata.get("model_path", "")
     if not path or not Path(path).is_file():
         raise RecordingError(f"recorded model '{path}' is not here: pass --model")
@@ -421,6 +424,20 @@ def format_report(r: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def check_json_output(dest: str | None, files: Sequence[str], model: str | None) -> None:
+    """--json refused before the replay (ConfigError, exit 2): a folder was a traceback after the whole
+    replay, and the recording itself (or one of its split files) was overwritten by the report."""
+    from hdlrm.runtime.recording.mcap_file import recording_files
+
+    inputs: list[str | Path | None] = [model, *files]
+    for f in files:
+        try:
+            inputs += recording_files(f)
+        except OSError:
+            pass  # no such recording: the replay says so
+    check_output_path(dest, "--json", inputs)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="hdlrm-replay", description=__doc__.split("\n\n")[0])
     p.add_argument("files", nargs="+", metavar="FILE.mcap", help="recording (split files: give the base name)")
@@ -430,6 +447,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = p.parse_args(argv)
     configure_logging(args, default="warning")
     try:
+        check_json_output(args.json, args.files, args.model)
         report = replay(args.files, args.model)
     except HdlrmError as e:
         print(f"hdlrm-replay: error: {one_line(e)}", file=sys.stderr)

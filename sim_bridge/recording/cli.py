@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from hdlrm.runtime.cli_common import add_common_arguments, configure_logging, write_json
+from hdlrm.runtime.cli_common import add_common_arguments, check_output_path, configure_logging, write_json
 from hdlrm.runtime.contract.errors import EXIT_BAD_INPUT, EXIT_OK, HdlrmError, one_line
 from hdlrm.runtime.recording.mcap_file import read_file
 from hdlrm.runtime.recording.recorder import RecordingError
@@ -73,6 +73,22 @@ def episode_info(path: Path) -> dict[str, Any]:
         "decisions": counts.get(DECISION_TOPIC, 0),
         "outcome": None if episode is None else episode["outcome"],
     }
+
+
+def episode_infos(files: Sequence[Path]) -> tuple[list[dict[str, Any]], list[str]]:
+    """:func:`episode_info` of every episode recording among ``files``, and the files that are none (an
+    empty file, another kind of MCAP, a model renamed .mcap: they were counted as episodes of type '?')."""
+    infos, skipped = [], []
+    for f in files:
+        info = episode_info(f)
+        if info["env_type"] == "?" and info["outcome"] is None and info["frames"] == 0:
+            skipped.append(str(f))
+        else:
+            infos.append(info)
+    if not infos:
+        raise RecordingError(f"none of the {len(files)} .mcap file(s) is an episode recording (made by "
+                             "hdlrm-eval --backend loop --record or hdlrm-sim --record)")
+    return infos, skipped
 
 
 def summarise_dataset(infos: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -207,11 +223,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     configure_logging(args, default="warning")
     shown = sys.stderr if args.json == "-" else sys.stdout
     try:
+        files = episode_files(args.dir)
+        # --json refused before the work: a folder was a traceback after it, a recording was overwritten
+        check_output_path(args.json, "--json", [*files, getattr(args, "model", None)])
         if args.cmd == "summary":
-            infos = [episode_info(f) for f in episode_files(args.dir)]
+            infos, skipped = episode_infos(files)
+            if skipped:
+                print(f"hdlrm-dataset: skipped {len(skipped)} file(s) that are no episode recordings: "
+                      f"{', '.join(skipped)}", file=sys.stderr)
             rows = summarise_dataset(infos)
             print(format_summary(rows), file=shown)
-            out: Any = {"rows": rows, "episodes": infos}
+            out: Any = {"rows": rows, "episodes": infos, "skipped": skipped}
         else:
             out = evaluate_dataset(args.dir, args.model)
             print(format_evaluation(out), file=shown)

@@ -12,6 +12,7 @@ without library source paths before any CAN frame is sent, 1 for a failure while
 from __future__ import annotations
 
 import argparse
+import difflib
 import logging
 import signal
 import sys
@@ -128,6 +129,19 @@ def check_output_files(cfg: RuntimeConfig, args: argparse.Namespace) -> None:
                       make_parent=False)
 
 
+def check_can_interface(cfg: RuntimeConfig) -> None:
+    """A ``can.interface`` python-can does not know is a typo that no retry can cure: refused at start-up
+    (ConfigError -> exit 2) instead of a runtime that reports "ready" and retries the bus forever."""
+    from can.interfaces import VALID_INTERFACES
+
+    name = cfg.can.interface
+    if name not in VALID_INTERFACES:
+        close = difflib.get_close_matches(name, sorted(VALID_INTERFACES), n=1)
+        raise ConfigError(f"can.interface '{name}' is not a python-can interface"
+                          + (f" (did you mean '{close[0]}'?)" if close else "")
+                          + f"; known: {', '.join(sorted(VALID_INTERFACES))}")
+
+
 def startup_error_text(e: BaseException) -> str:
     """One line, without the library's source paths ("at /root/.cargo/.../tcp.rs:61.")."""
     text: str = strip_source_paths(e)
@@ -168,6 +182,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         cfg = apply_overrides(load_config(args.config), args)
         if not args.sim:  # (--sim --record is a folder of episode files: the simulator checks it)
             check_output_files(cfg, args)
+            check_can_interface(cfg)
         if args.check_motors and not (0.05 <= args.check_speed <= 5.0 and 0.2 <= args.check_duration <= 10.0):
             raise ConfigError("--check-speed must lie in [0.05, 5] wheel rev/s and --check-duration in [0.2, 10] s")
     except ConfigError as e:

@@ -77,6 +77,16 @@ def test_runtime_model_that_is_a_path_but_no_onnx_file(tmp_path: Path, capsys: p
     _one_line_error(capsys.readouterr().err, says)
 
 
+def test_runtime_unknown_can_interface_exits_2_instead_of_retrying_forever(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    model = write_policy(tmp_path / "p.onnx")
+    log = tmp_path / "can.log"
+    # was: "runtime ready", then "cannot open CAN socketcn:hdlrm0 ... retrying in the background" forever
+    assert runtime_cli.main(["--model", str(model), "--can-interface", "socketcn", "--can-log", str(log)]) == 2
+    _one_line_error(capsys.readouterr().err, "can.interface 'socketcn'", "did you mean 'socketcan'?")
+    assert not log.exists()
+
+
 def test_runtime_zenoh_config_that_is_a_directory(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     model = write_policy(tmp_path / "p.onnx")
     assert runtime_cli.main(["--model", str(model), "--zenoh-config", str(tmp_path)]) == 2

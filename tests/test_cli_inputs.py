@@ -195,6 +195,37 @@ def test_train_out_that_is_a_file_exits_2(tmp_path: Path, capsys: pytest.Capture
     assert a_file.read_text() == "keep"
 
 
+def test_train_seeds_and_sweep_are_checked_whole_before_the_first_run(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("torch")
+    from hdlrm.training.cli import train_main
+
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text("[grid]\nlr = [1e-4, nan]\n")  # the 1st point trained; the 2nd failed much later
+    out = tmp_path / "out"
+    assert train_main(["--config", str(TRAIN_CONFIG), "--out", str(out), "--seeds", "0", "--sweep", str(sweep)]) == 2
+    _one_line_error(capsys.readouterr().err, "lr must be finite")
+    # the range was built before its bound was checked: 0-99999999 filled the memory until killed
+    assert train_main(["--config", str(TRAIN_CONFIG), "--out", str(out), "--seeds", "0-99999999"]) == 2
+    _one_line_error(capsys.readouterr().err, "seeds must lie in [0, 1000000)")
+    assert not out.exists()
+
+
+def test_train_init_weights_that_is_no_checkpoint_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                          tiny_cfg) -> None:
+    pytest.importorskip("torch")
+    from hdlrm.training.cli import train_main
+
+    config = tmp_path / "c.toml"
+    config.write_text(tiny_cfg.to_toml())
+    bogus = tmp_path / "w.pt"
+    bogus.write_text("# not a checkpoint\n")
+    argv = ["--config", str(config), "--out", str(tmp_path / "run"), "--set", f'init_weights="{bogus}"']
+    assert train_main(argv) == 2  # was a ConfigError traceback (exit 1) from the Trainer
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "is not an hdlrm-train checkpoint" in err.strip().splitlines()[-1]
+
+
 @pytest.mark.parametrize("checkpoint", [None, b"", b"PK\x03\x04 truncated"])
 def test_train_resume_without_a_usable_checkpoint_exits_2_and_keeps_the_run(
         tmp_path: Path, capsys: pytest.CaptureFixture[str], tiny_cfg, checkpoint: bytes | None) -> None:

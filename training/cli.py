@@ -87,10 +87,16 @@ def _train_seeds(args: argparse.Namespace) -> int:
         raise ConfigError("--seeds takes the seeds from the list; put other changes in the config or --sweep")
     seeds = scale_out.parse_seeds(args.seeds)
     specs = scale_out.plan(args.config, args.out, seeds, args.sweep, tensorboard=not args.no_tensorboard)
-    HDLRMConfig.from_toml(args.config, specs[0].overrides)  # fail fast on a bad config / sweep key
+    for spec in specs:  # every point, not only the first: a bad value in the grid's 2nd point ran the 1st
+        HDLRMConfig.from_toml(args.config, {**spec.overrides, "seed": spec.seed}).validate()
     print(f"hdlrm-train: {len(specs)} runs ({'Ray ' + args.ray if args.ray else 'in this process'})",
           file=sys.stderr)
     rows = scale_out.run_all(specs, args.ray)
+    if len(rows) < len(specs) or any(r.get("interrupted") for r in rows):
+        # no seeds.md: a table over unfinished runs would look like the result
+        print(f"hdlrm-train: stopped: {sum(not r.get('interrupted') for r in rows)} of {len(specs)} runs "
+              f"finished; continue one with hdlrm-train --out RUN --resume", file=sys.stderr)
+        return 0
     print(scale_out.write_table(args.out, rows), end="")
     return 0
 
@@ -152,7 +158,12 @@ def train_main(argv: list[str] | None = None) -> int:
             f.write(json.dumps({"utc": prov["started_utc"], "changes": changes, "command": prov["command"]}) + "\n")
         print(f"hdlrm-train: resuming with changed config: {'; '.join(changes)}", file=sys.stderr)
     print(describe(cfg), file=sys.stderr)
-    trainer = Trainer(cfg, out, provenance=prov, tensorboard=not args.no_tensorboard, progress=not args.no_progress)
+    try:
+        trainer = Trainer(cfg, out, provenance=prov, tensorboard=not args.no_tensorboard,
+                          progress=not args.no_progress)
+    except HdlrmError as e:  # e.g. init_weights that is no checkpoint (a ConfigError traceback before)
+        print(f"hdlrm-train: error: {one_line(e)}", file=sys.stderr)
+        return exit_code(e)
 
     def _stop(signum: int, _frame: Any) -> None:
         trainer.stop.set()

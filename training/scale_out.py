@@ -16,6 +16,8 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import signal
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,6 +37,9 @@ def parse_seeds(text: str) -> list[int]:
                 lo, hi = (int(x) for x in part.split("-", 1))
                 if hi < lo:
                     raise ValueError
+                if hi >= 1_000_000:  # checked before the range is built (0-99999999 ate the memory)
+                    seeds.add(hi)
+                    continue
                 seeds.update(range(lo, hi + 1))
             elif part:
                 seeds.add(int(part))
@@ -75,17 +80,21 @@ class RunSpec:
     tensorboard: bool = True
 
 
-def run_one(spec: RunSpec) -> dict[str, Any]:
-    """Train one run in this process; its summary row."""
+def run_one(spec: RunSpec, stop: threading.Event | None = None) -> dict[str, Any]:
+    """Train one run in this process; its summary row. ``stop`` (set by a signal handler) ends it with a
+    checkpoint, as a single run's SIGINT does."""
     from hdlrm.training.config import HDLRMConfig
     from hdlrm.training.trainer import Trainer, git_commit
 
     cfg = HDLRMConfig.from_toml(spec.config, {**spec.overrides, "seed": spec.seed})
     prov = {"command": f"hdlrm-train --config {spec.config} --seed {spec.seed} (sweep point {spec.overrides})",
             "config_file": spec.config, "git_commit": git_commit()}
-    st = Trainer(cfg, spec.out, provenance=prov, tensorboard=spec.tensorboard, progress=False).train()
+    trainer = Trainer(cfg, spec.out, provenance=prov, tensorboard=spec.tensorboard, progress=False)
+    if stop is not None:
+        trainer.stop = stop
+    st = trainer.train()
     return {"out": spec.out, "seed": spec.seed, "point": point_name(spec.overrides), "env_steps": st.step,
-            "wall_s": round(st.wall_s, 1), "best_val_sr": st.best_sr}
+            "wall_s": round(st.wall_s, 1), "best_val_sr": st.best_sr, "interrupted": trainer.interrupted}
 
 
 def plan(config: str, out: str | Path, seeds: Sequence[int], sweep: str | Path | None,
@@ -96,11 +105,29 @@ def plan(config: str, out: str | Path, seeds: Sequence[int], sweep: str | Path |
             for p in points for s in seeds]
 
 
+def _run_here(specs: Sequence[RunSpec]) -> list[dict[str, Any]]:
+    """The runs one after another in this process; SIGINT/SIGTERM stop the current one with a checkpoint
+    and skip the rest (it was a KeyboardInterrupt traceback mid-step)."""
+    stop = threading.Event()
+    rows: list[dict[str, Any]] = []
+    in_main = threading.current_thread() is threading.main_thread()
+    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)} if in_main else {}
+    try:
+        for spec in specs:
+            if stop.is_set():
+                break
+            rows.append(run_one(spec, stop))
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    return rows
+
+
 def run_all(specs: Sequence[RunSpec], ray_address: str | None = None,
             cpus_per_run: float = 1.0) -> list[dict[str, Any]]:
     """Every run, as Ray tasks when ``ray_address`` is given ("local", "auto" or HOST:PORT)."""
     if ray_address is None:
-        return [run_one(s) for s in specs]
+        return _run_here(specs)
     from hdlrm.sim_bridge.evaluation.distributed import init_ray
 
     ray = init_ray(None if ray_address == "local" else ray_address)

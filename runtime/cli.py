@@ -183,6 +183,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not args.sim:  # (--sim --record is a folder of episode files: the simulator checks it)
             check_output_files(cfg, args)
             check_can_interface(cfg)
+        if not cfg.record.path and (args.record_max_mb is not None or args.record_split_s is not None):
+            logging.getLogger("hdlrm.runtime").warning(
+                "--record-max-mb / --record-split-s have no effect without --record (or [record] path)")
         if args.check_motors and not (0.05 <= args.check_speed <= 5.0 and 0.2 <= args.check_duration <= 10.0):
             raise ConfigError("--check-speed must lie in [0.05, 5] wheel rev/s and --check-duration in [0.2, 10] s")
     except ConfigError as e:

@@ -87,6 +87,14 @@ def test_runtime_unknown_can_interface_exits_2_instead_of_retrying_forever(
     assert not log.exists()
 
 
+def test_runtime_record_options_without_a_recording_are_named(tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    # silently ignored before; the run is stopped here by a model that does not exist
+    assert runtime_cli.main(["--model", str(tmp_path / "nope.onnx"), "--record-split-s", "60"]) == 2
+    err = capsys.readouterr().err
+    assert "--record-split-s have no effect without --record" in err and "model file not found" in err
+
+
 def test_runtime_zenoh_config_that_is_a_directory(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     model = write_policy(tmp_path / "p.onnx")
     assert runtime_cli.main(["--model", str(model), "--zenoh-config", str(tmp_path)]) == 2

@@ -179,6 +179,7 @@ TRAIN_CONFIG = Path(__file__).resolve().parents[1] / "training" / "configs" / "h
     ("log_every=0", "log_every must be >= 1"),  # ZeroDivisionError traceback
     ("eval_episodes=0", "eval_episodes must be >= 1"),  # trained, validating on no episodes
     ("scan_feat=0", "scan_feat must be >= 1"),  # trained a zero-width network
+    ("total_steps=100 --change-config", "--change-config goes with --resume"),  # ignored: a fresh run trained
 ])
 def test_train_refuses_bad_overrides_before_training(tmp_path: Path, capsys: pytest.CaptureFixture[str],
                                                      override: str, says: str) -> None:
@@ -186,7 +187,8 @@ def test_train_refuses_bad_overrides_before_training(tmp_path: Path, capsys: pyt
     from hdlrm.training.cli import train_main
 
     out = tmp_path / "run"
-    assert train_main(["--config", str(TRAIN_CONFIG), "--out", str(out), "--set", override]) == 2
+    override, *more = override.split()
+    assert train_main(["--config", str(TRAIN_CONFIG), "--out", str(out), "--set", override, *more]) == 2
     _one_line_error(capsys.readouterr().err, "hdlrm-train: error: ", says)
     assert not out.exists()
 

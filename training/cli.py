@@ -120,6 +120,8 @@ def train_main(argv: list[str] | None = None) -> int:
             return _train_seeds(args)
         if args.sweep or args.ray:
             raise ConfigError("--sweep and --ray go with --seeds")
+        if args.change_config and not args.resume:  # was ignored: a fresh run trained
+            raise ConfigError("--change-config goes with --resume")
         out = Path(args.out)
         changes: list[str] = []
         if args.resume:

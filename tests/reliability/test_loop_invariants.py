@@ -18,11 +18,13 @@ fake ODrives received, decoded with runtime/drivers/odrive/cansimple.py) and on 
 * limits: every Set_Input_Vel is finite and within ``max_motor_rev_s``; each (left, right) pair, as body
   velocity, within the robot's ``max_linear_speed_m_s`` / ``max_angular_speed_rad_s``; the same for every
   cycle result and cmd_vel publication;
-* smoothing: between consecutive wheel commands on the wire, v changes by at most ``a_lin * (dt + period)``
-  and omega by ``a_ang * (dt + period)`` (dt = time between the two commands; one period of slack: the
-  smoother allows a full period's change on the first command after a rest, and a command the rate limiter
-  deferred is sent up to a slot after it was decided). Exempt: a stop (both wheels zero) and, for v only, a
-  linear stop (v = 0, the collision guard turning in place): stops go out at once (docs/reliability.md);
+* smoothing: between consecutive wheel commands on the wire, v changes by at most ``a_lin * (dt + period +
+  wait)`` and omega by ``a_ang * (dt + period + wait)``: dt = time between the two commands; one period of
+  slack, as the smoother allows a full period's change on the first command after a rest; wait = the queue
+  waits of the scans whose cycles ran in between, as the smoother steps over scan arrival times (so that a
+  replay reproduces it), not over the times the commands go out. Exempt: a stop (both wheels zero) and, for
+  v only, a linear stop (v = 0, the collision guard turning in place): stops go out at once
+  (docs/reliability.md);
 * estop: engaging sends the ODrive Estop frames ("odrive" mode) or zero ("zero" mode) from the estop call
   itself; while engaged no non-zero Set_Input_Vel is sent, and (odrive mode) the Estop frames are repeated
   at least every ``estop_repeat_s``;
@@ -316,6 +318,8 @@ class WireMonitor:
     commands: list[WireCommand] = field(default_factory=list)
     last_estop_frames_t: float | None = None
     estop_pairs: int = 0  # times both axes got an Estop frame in one call
+    #: queue waits of the scans whose cycles ran since the last command (the smoother's slack, see _command)
+    queued_s: float = 0.0
     read: int = 0
 
     def take(self, frames: list[Any], now: float, estop: bool) -> list[WireCommand]:
@@ -355,7 +359,9 @@ class WireMonitor:
         prev = self.last
         if prev is not None and not cmd.stop:
             lin, ang = self.cfg.smoother.limits(robot)
-            span = max(now - prev.t, 0.0) + self.period_s
+            # the smoother steps over the cycles' scan *arrival* times (so a replay reproduces it), so each scan
+            # that waited in a queue allows its wait on top of the time between the two commands
+            span = max(now - prev.t, 0.0) + self.period_s + self.queued_s
             if cmd.v != 0.0 and abs(cmd.v - prev.v) > lin * span + EPS:
                 raise Violation(f"v jumped {prev.v:.4f} -> {cmd.v:.4f} m/s in {now - prev.t:.3f} s "
                                 f"(smoother limit {lin} m/s^2)")
@@ -364,6 +370,7 @@ class WireMonitor:
                                 f"(smoother limit {ang} rad/s^2)")
         self.last = cmd
         self.commands.append(cmd)
+        self.queued_s = 0.0
         return cmd
 
     def driving(self) -> bool:
@@ -413,8 +420,9 @@ class Run:
         self.wire = WireMonitor(self.cfg, rig.loop.period_s, robot.left.node_id, robot.right.node_id)
         self.counters: dict[str, int] = {}
         self.cycles: list[Any] = []
-        #: the clock jumped with no call into the loop (a pause): until a tick or a scan cycle has run, only the
-        #: estop call ran, which is not where a stall is noticed
+        #: the clock jumped with no call into the loop (a pause): until a tick or a scan cycle has run, the
+        #: deadlines are not checked (an estop sample or a dropped scan is handled first, which is not where
+        #: stale inputs or a stall are noticed; the watchdog thread ticks within 20 ms)
         self.paused = False
         self._observe(sending=False)
 
@@ -542,13 +550,14 @@ class Run:
         msg, valid, invalid = scan_message(s, stamp)
         t = self.now - s.delay_s
         before = self._rejected()
+        self.wire.queued_s += s.delay_s
         res = self.loop.on_scan(msg, t)
-        self.paused = False
         i = self.inputs
-        if not valid:
+        if not valid:  # dropped, not acted on: stale inputs are the watchdog tick's to stop (docs/wire-format.md)
             assert res.reasons == [StopReason.BAD_SCAN] and self._rejected() == before + 1
             self._observe(sending=True)
             return
+        self.paused = False  # a cycle ran: it notices a stall itself
         assert StopReason.BAD_SCAN not in res.reasons and self._rejected() == before
         self.cycles.append(res)
         self._in_limits(res.v, res.omega, "cycle result")

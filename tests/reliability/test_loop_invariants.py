@@ -550,7 +550,7 @@ class Run:
         msg, valid, invalid = scan_message(s, stamp)
         t = self.now - s.delay_s
         before = self._rejected()
-        self.wire.queued_s += s.delay_s
+        self.wire.queued_s += s.delay_s if valid else 0.0  # a dropped scan decides nothing
         res = self.loop.on_scan(msg, t)
         i = self.inputs
         if not valid:  # dropped, not acted on: stale inputs are the watchdog tick's to stop (docs/wire-format.md)

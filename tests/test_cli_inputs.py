@@ -14,6 +14,8 @@ from hdlrm.runtime import cli as runtime_cli
 from hdlrm.runtime.cli_common import check_output_path
 from hdlrm.runtime.contract.errors import ConfigError
 
+TRAIN_CONFIG = Path(__file__).resolve().parents[1] / "training" / "configs" / "hdlrm.toml"
+
 
 def _one_line_error(err: str, *needles: str) -> None:
     lines = [ln for ln in err.strip().splitlines() if "pybullet build time" not in ln]
@@ -40,6 +42,25 @@ def test_check_output_path_refuses_what_cannot_be_written(tmp_path: Path) -> Non
     with pytest.raises(ConfigError, match="would overwrite"):
         check_output_path(tmp_path / "." / "model.onnx", "--out", [None, "-", a_file])
     assert a_file.read_bytes() == b"model"
+
+
+def test_read_only_folders_are_refused(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                       capsys: pytest.CaptureFixture[str]) -> None:
+    """(Tests run as root here, where every folder is writable: os.access is made to say what it says to an
+    ordinary user for a 0555 folder; checked by hand with setpriv as nobody, cli_matrix.md.)"""
+    import os
+
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    real_access = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode: False if Path(p) == ro else real_access(p, mode))
+    with pytest.raises(ConfigError, match="is not writable"):
+        check_output_path(ro / "r.json", "--json")
+    pytest.importorskip("torch")
+    from hdlrm.training.cli import train_main
+
+    assert train_main(["--config", str(TRAIN_CONFIG), "--out", str(ro / "run")]) == 2  # PermissionError traceback
+    _one_line_error(capsys.readouterr().err, "folder", "is not writable")
 
 
 # --- hdlrm-runtime ----------------------------------------------------------------------------------------
@@ -165,8 +186,6 @@ def test_runtime_sim_refuses_bad_arguments_before_the_first_episode(
 
 
 # --- hdlrm-train ------------------------------------------------------------------------------------------
-
-TRAIN_CONFIG = Path(__file__).resolve().parents[1] / "training" / "configs" / "hdlrm.toml"
 
 
 @pytest.mark.parametrize("override, says", [

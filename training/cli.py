@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shlex
 import signal
 import sys
@@ -102,12 +103,14 @@ def _train_seeds(args: argparse.Namespace) -> int:
 
 
 def run_dir_check(out: Path) -> None:
-    """--out must be (or become) a folder: a file there, or a file on its path, was a traceback after the
-    config had been read (FileExistsError / NotADirectoryError)."""
+    """--out must be (or become) a writable folder: a file there, a file on its path or a read-only folder
+    was a traceback after the config had been read (FileExistsError / NotADirectoryError / PermissionError)."""
     for p in (out, *out.parents):
         if p.exists():
             if not p.is_dir():
                 raise ConfigError(f"--out {out}: {p} is a file, not a run folder")
+            if not os.access(p, os.W_OK | os.X_OK):  # was a PermissionError traceback from mkdir
+                raise ConfigError(f"--out {out}: folder {p} is not writable")
             return
 
 

@@ -20,6 +20,7 @@ from hdlrm.runtime.contract.errors import ConfigError
 from hdlrm.runtime.contract.robot import RobotDescription, load_robot
 from hdlrm.runtime.control.estop_authority import check_release_sources
 from hdlrm.runtime.control.shield import FALLBACK_TIES, FALLBACKS, MOVING_RULES, STATIC_RULES
+from hdlrm.runtime.transport.endpoints import endpoint_error
 
 __all__ = ["ConfigError", "RobotDescription", "RuntimeConfig", "config_from_dict", "load_config"]
 
@@ -513,6 +514,9 @@ class RuntimeConfig:
             for ep in getattr(z, name):
                 if "/" not in ep:
                     raise ConfigError(f"zenoh.{name} endpoint '{ep}' is not of the form proto/address")
+                bad = endpoint_error(ep)  # a port above 65535: connect retried it forever
+                if bad is not None:
+                    raise ConfigError(f"zenoh.{name} endpoint {bad}")
         if 0 < k.control_period_s < MIN_CONTROL_PERIOD_S:
             raise ConfigError(
                 f"control.control_period_s = {k.control_period_s!r} is outside its range: 0 (= from the model) "

@@ -108,6 +108,18 @@ def test_runtime_unknown_can_interface_exits_2_instead_of_retrying_forever(
     assert not log.exists()
 
 
+@pytest.mark.parametrize("flag", ["--connect", "--listen"])
+def test_runtime_endpoint_port_out_of_range_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                     flag: str) -> None:
+    from hdlrm.runtime.transport.endpoints import endpoint_error
+
+    assert endpoint_error("tcp/[::1]:7447") is None and endpoint_error("tls/robot.local:0#iface=eth0") is None
+    model = write_policy(tmp_path / "p.onnx")
+    # --connect: "runtime ready", then zenoh retried the impossible port forever
+    assert runtime_cli.main(["--model", str(model), flag, "tcp/127.0.0.1:99999"]) == 2
+    _one_line_error(capsys.readouterr().err, "port '99999' is not a number in [0, 65535]")
+
+
 def test_runtime_record_options_without_a_recording_are_named(tmp_path: Path,
                                                               capsys: pytest.CaptureFixture[str]) -> None:
     # silently ignored before; the run is stopped here by a model that does not exist

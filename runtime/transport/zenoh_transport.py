@@ -37,6 +37,7 @@ from hdlrm.runtime.ros2.keys import (
     topic_key,
 )
 from hdlrm.runtime.ros2.messages import Message, MessageDecodeError
+from hdlrm.runtime.transport.endpoints import endpoint_error
 
 M = TypeVar("M", bound=Message)
 log = logging.getLogger("hdlrm.runtime.transport.zenoh_transport")
@@ -69,8 +70,9 @@ def make_zenoh_config(
     a file cannot turn multicast scouting on. Raises :class:`ConfigError` (one line).
     """
     for ep in (*connect, *listen):
-        if not isinstance(ep, str) or "/" not in ep:
-            raise ConfigError(f"zenoh endpoint {ep!r} is not of the form proto/address:port")
+        bad = endpoint_error(ep)
+        if bad is not None:
+            raise ConfigError(f"zenoh endpoint {bad}")
     conf = load_zenoh_file(config_file) if config_file else zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "true" if multicast else "false")

@@ -160,7 +160,7 @@ def test_signal_zero_velocity_then_idle_then_exit(tmp_path, sig):
         ("namespace", "zenoh.namespace 'bad name!' is not a valid ROS namespace"),
         ("topic", "topics.scan 'sc*an' is not a valid ROS topic name"),
         ("listen_address", "zenoh session cannot start: Can not create a new TCP listener"),
-        ("listen_port", "zenoh session cannot start: invalid port value"),
+        ("listen_port", "port 'notaport' is not a number in [0, 65535]"),  # now the config's check, not zenoh's
         ("listen_protocol", "zenoh session cannot start: Unicast not supported for udx protocol"),
         ("shield_for_model", "[shield] with this model: shield.moving_rule = 'passive' needs horizon_s"),
     ],

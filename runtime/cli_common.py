@@ -126,7 +126,8 @@ def missing_extra(e: ModuleNotFoundError) -> str | None:
 def run_entry(target: str, argv: Sequence[str] | None, prog: str) -> int:
     """Import ``module:function`` and call it with ``argv``; a missing optional extra becomes one line
     naming the extra to install and exit 2 instead of a traceback (console scripts point here, so a core-only
-    install's ``hdlrm-sim`` says what to install)."""
+    install's ``hdlrm-sim`` says what to install). Ctrl-C that the command does not handle itself (hdlrm-train
+    checkpoints and exits 0; hdlrm-sim stops cleanly) is one line and exit 1: no result was produced."""
     module, func = target.split(":")
     try:
         mod = importlib.import_module(module)
@@ -136,7 +137,11 @@ def run_entry(target: str, argv: Sequence[str] | None, prog: str) -> int:
             raise
         print(f"{prog}: error: {hint}", file=sys.stderr)
         return 2
-    return int(getattr(mod, func)(argv) or 0)
+    try:
+        return int(getattr(mod, func)(argv) or 0)
+    except KeyboardInterrupt:  # Ctrl-C in a command without its own SIGINT handling: one line, no traceback
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 1
 
 
 class Progress:

@@ -4,6 +4,7 @@ overwritten by an output. Now: one line on stderr, exit 2 before anything runs, 
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import pytest
@@ -25,6 +26,20 @@ def _one_line_error(err: str, *needles: str) -> None:
 
 
 # --- the shared output-path check -----------------------------------------------------------------------
+
+
+def test_ctrl_c_in_a_command_is_one_line_not_a_traceback(monkeypatch: pytest.MonkeyPatch,
+                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    import types
+
+    from hdlrm.runtime import cli_common
+
+    def interrupted(argv: object) -> int:
+        raise KeyboardInterrupt
+
+    monkeypatch.setitem(sys.modules, "fake_cmd", types.SimpleNamespace(main=interrupted))
+    assert cli_common.run_entry("fake_cmd:main", [], "hdlrm-export") == 1
+    assert capsys.readouterr().err == "hdlrm-export: interrupted\n"
 
 
 def test_check_output_path_refuses_what_cannot_be_written(tmp_path: Path) -> None:
@@ -298,7 +313,8 @@ def test_train_resume_without_a_usable_checkpoint_exits_2_and_keeps_the_run(
     (["--out", "{tmp}"], "is a directory"),  # IsADirectoryError after the export, a whole .tmp model left
     (["--out", "{ckpt}"], "would overwrite"),  # the checkpoint was replaced by the ONNX model
     ([], "--out is required"),  # exit 1
-    (["--observations", "10"], "--observations must be >= 1000"),  # exit 1
+    (["--observations", "10"], "--observations must lie in [1000, "),  # exit 1
+    (["--observations", "1000000000"], "--observations must lie in [1000, "),  # recorded until out of memory
 ])
 def test_export_refuses_bad_arguments_with_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str],
                                                   extra: list[str], says: str) -> None:

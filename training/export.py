@@ -52,6 +52,8 @@ OPSET = 17
 #: Observations for the parity check / calibration come from this seed range (training range, apart from
 #: training episodes and validation).
 RECORD_SEED = 950_000
+#: The most observations --observations records (about 2 kB each for a 3 x 180 scan: 200 MB).
+MAX_OBSERVATIONS = 100_000
 #: The largest --seed (the simulator's scenario seeds are int64).
 MAX_RECORD_SEED = 2**62
 
@@ -364,8 +366,8 @@ def argument_check(args: argparse.Namespace) -> None:
         return
     if not args.out:
         raise ExportInputError("--out is required")
-    if args.observations < 1000:
-        raise ExportInputError("--observations must be >= 1000")
+    if not 1000 <= args.observations <= MAX_OBSERVATIONS:  # 1e9 recorded until the memory ran out
+        raise ExportInputError(f"--observations must lie in [1000, {MAX_OBSERVATIONS}] (got {args.observations})")
     if (args.checkpoint is None) == (args.from_sb3 is None):
         raise ExportInputError("give either a checkpoint or --from-sb3 ZIP")
     if not (math.isfinite(args.tolerance) and args.tolerance > 0):

@@ -101,6 +101,27 @@ def test_runtime_refuses_outputs_before_any_can_frame(tmp_path: Path, capsys: py
         nodes.close()
 
 
+def test_a_restarted_runtime_appends_to_the_can_log(tmp_path: Path) -> None:
+    """The candump log of a run that ended (a crash under systemd, the last --sim episode) survives the next
+    start: it was opened with truncation, destroying the frames that explain the restart."""
+    from hdlrm.runtime.config import CanConfig
+    from hdlrm.runtime.contract.robot import load_robot
+    from hdlrm.runtime.drivers.odrive.diff_drive import DiffDriveMotors
+
+    log = tmp_path / "can.log"
+    log.write_text("(1.000000) hdlrm0 00B#0200000001000000 T\n")  # the previous run's last frame
+    ch = fresh_channel("cli-inputs")
+    nodes = FakeODrives(ch)
+    motors = DiffDriveMotors(load_robot(), CanConfig(channel=ch), threaded_rx=False, log_file=str(log))
+    try:
+        motors.start()
+    finally:
+        motors.close()
+        nodes.close()
+    lines = log.read_text().splitlines()
+    assert lines[0] == "(1.000000) hdlrm0 00B#0200000001000000 T" and len(lines) > 1
+
+
 @pytest.mark.parametrize("spec, says", [
     ("{tmp}", "is a directory"),  # was "unknown policy '/tmp/...'"
     ("{tmp}/best.pt", "export it first"),

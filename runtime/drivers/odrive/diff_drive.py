@@ -245,7 +245,9 @@ class DiffDriveMotors(MotorDriver):
         """Open the bus (and the candump log). Returns False (and schedules a retry) on failure."""
         with self._lock:
             if self._log is None and self._log_path:
-                self._log = can.io.CanutilsLogWriter(self._log_path, channel=self.cfg.channel)
+                # appended to: a restart (systemd Restart=on-failure) or the next --sim episode used to
+                # truncate the log that shows what happened before it
+                self._log = can.io.CanutilsLogWriter(self._log_path, channel=self.cfg.channel, append=True)
             try:
                 self.bus = self._bus_factory()
             except (*BUS_ERRORS, can.CanInterfaceNotImplementedError) as e:

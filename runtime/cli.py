@@ -125,8 +125,9 @@ def check_output_files(cfg: RuntimeConfig, args: argparse.Namespace) -> None:
     robot_file = cfg.robot_file and Path(args.config or ".").parent / cfg.robot_file  # relative to the config
     inputs = [args.model, args.config, cfg.zenoh.config_file, cfg.model.public_key, robot_file or None]
     check_output_path(cfg.can.log_file or None, "can.log_file (--can-log)", inputs, make_parent=False)
-    check_output_path(cfg.record.path or None, "record.path (--record)", [*inputs, cfg.can.log_file],
-                      make_parent=False)
+    if not args.sim:  # (--sim --record is a folder of episode files: the simulator checks it)
+        check_output_path(cfg.record.path or None, "record.path (--record)", [*inputs, cfg.can.log_file],
+                          make_parent=False)
 
 
 def check_can_interface(cfg: RuntimeConfig) -> None:
@@ -180,8 +181,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     # Everything that can be wrong with the inputs is checked here, before any CAN frame exists.
     try:
         cfg = apply_overrides(load_config(args.config), args)
-        if not args.sim:  # (--sim --record is a folder of episode files: the simulator checks it)
-            check_output_files(cfg, args)
+        check_output_files(cfg, args)
+        if not args.sim:  # (--sim drives its own virtual bus)
             check_can_interface(cfg)
         if not cfg.record.path and (args.record_max_mb is not None or args.record_split_s is not None):
             logging.getLogger("hdlrm.runtime").warning(

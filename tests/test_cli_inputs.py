@@ -220,6 +220,7 @@ def test_sim_write_runtime_config_makes_its_folder(tmp_path: Path) -> None:
     (["--json", "{tmp}"], "is a directory"),  # IsADirectoryError after every episode
     (["--json", "{model}"], "would overwrite"),
     (["--record", "{model}"], "names a folder"),
+    (["--can-log", "{model}"], "would overwrite"),  # the model was overwritten by the episodes' CAN log
 ])
 def test_runtime_sim_refuses_bad_arguments_before_the_first_episode(
         tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: list[str], says: str) -> None:

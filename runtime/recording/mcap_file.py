@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from hdlrm.runtime.recording.recorder import RecordingError, RecordSink, SinkFactory
+from hdlrm.runtime.recording.recorder import RecordingError, RecordSink, SinkFactory, split_files
 from hdlrm.runtime.recording.schemas import METADATA_NAME, PROFILE, ChannelSpec
 
 #: chunk size of recordings: ~0.1 s of a 30 Hz LiDAR + decisions + CAN per chunk, so a cut loses little
@@ -192,16 +192,10 @@ def recording_files(path: str | Path) -> list[Path]:
     p = Path(path)
     if p.is_file():
         return [p]
-    parts = sorted(p.parent.glob(f"{p.stem}_*{p.suffix or '.mcap'}"), key=lambda q: _index(q, p.stem))
-    parts = [q for q in parts if _index(q, p.stem) >= 0]
+    parts = split_files(p)
     if not parts:
         raise FileNotFoundError(f"no recording at {p} (nor split files {p.stem}_N{p.suffix})")
     return parts
-
-
-def _index(q: Path, stem: str) -> int:
-    tail = q.stem[len(stem) + 1 :]
-    return int(tail) if tail.isdigit() else -1
 
 
 def read_recording(paths: Iterable[str | Path], topics: Iterable[str] | None = None) -> Iterator[RecordedFile]:

@@ -74,6 +74,50 @@ def file_path(path: Path, index: int, rotating: bool) -> Path:
     return path.with_name(f"{path.stem}_{index}{path.suffix or '.mcap'}")
 
 
+def split_files(path: Path) -> list[Path]:
+    """The split files ``<stem>_<i><suffix>`` of a rotated recording at ``path`` that exist, in index order."""
+    suffix = path.suffix or ".mcap"
+    parts = [(int(q.stem[len(path.stem) + 1:]), q) for q in path.parent.glob(f"{path.stem}_*{suffix}")
+             if q.stem[len(path.stem) + 1:].isdigit() and q.is_file()]
+    return [q for _, q in sorted(parts)]
+
+
+def set_aside_previous(path: Path, keep: int) -> list[Path]:
+    """Before a recording starts at ``path``: the files a previous run left there are renamed to
+    ``<stem>.prev-<UTC time of the newest one's modification>[_<i>]<suffix>``, so that a restart (systemd's
+    Restart=) keeps the recording of the failure it restarts from instead of overwriting it. Of the previous
+    runs set aside so, only the newest ``keep`` stay; older ones are deleted (a crash loop must not fill the disk;
+    ``keep = 0``: the previous files are deleted, the old overwrite). Returns the new paths. OSError propagates
+    (the recorder then fails, the robot drives on)."""
+    current = ([path] if path.is_file() else []) + split_files(path)  # (this run may rotate when that did not)
+    suffix = path.suffix or ".mcap"
+    moved: list[Path] = []
+    if current and keep > 0:
+        newest = max(f.stat().st_mtime for f in current)
+        stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime(newest)) + f"{newest % 1:.6f}"[1:] + "Z"
+        tag, k = f"{path.stem}.prev-{stamp}", 1
+        while any(f.name.startswith(tag + "_") or f.name == tag + suffix for f in path.parent.iterdir()):
+            tag, k = f"{path.stem}.prev-{stamp}-{k}", k + 1  # (two restarts within one clock tick)
+        for f in current:
+            index = f.name[len(path.stem): -len(suffix)] if f != path else ""  # "_<i>" or ""
+            new = path.with_name(f"{tag}{index}{suffix}")
+            f.rename(new)
+            moved.append(new)
+    elif current:
+        for f in current:
+            f.unlink()
+    # previous runs: <stem>.prev-<stamp>[-k][_<i>]<suffix>, grouped by stamp; the newest `keep` stay
+    prefix = f"{path.stem}.prev-"
+    runs: dict[str, list[Path]] = {}
+    for f in path.parent.iterdir() if path.parent.is_dir() else ():
+        if f.name.startswith(prefix) and f.suffix == suffix and f.is_file():
+            runs.setdefault(f.name[len(prefix): -len(suffix)].split("_")[0], []).append(f)
+    for old in sorted(runs)[: max(len(runs) - keep, 0)]:
+        for f in runs[old]:
+            f.unlink()
+    return moved
+
+
 def _json(doc: Any) -> bytes:
     """Compact JSON; NaN/inf become null (the slow walk only runs when there is one)."""
     try:
@@ -108,7 +152,13 @@ class Recorder:
         epoch_offset_ns: int | None = None,
         namespace: str = "",
         metadata: Mapping[str, str] | None = None,
+        keep_previous: int | None = None,
     ):
+        """``keep_previous``: None, files at ``path`` are overwritten (the simulators' datasets, rewritten on a
+        rerun); a count, what a previous run left there is set aside first and that many previous runs are
+        kept (:func:`set_aside_previous`; the runtime's ``[record] keep_previous``)."""
+        if keep_previous is not None and keep_previous < 0:
+            raise RecordingError("record keep_previous must be >= 0")
         if max_bytes < 0 or split_s < 0 or not math.isfinite(split_s):
             raise RecordingError("record max size and split period must be >= 0")
         if queue_items < 1:
@@ -123,6 +173,8 @@ class Recorder:
         self.epoch_offset_ns = time.time_ns() - time.monotonic_ns() if epoch_offset_ns is None else epoch_offset_ns
         self.namespace = namespace
         self.metadata = dict(metadata or {})
+        self.keep_previous = keep_previous
+        self.set_aside: list[str] = []  # the previous run's files, as renamed before the first file opened
         self._q: deque[tuple[Any, ...]] = deque()
         self._wake = threading.Event()
         self._accepting = False
@@ -240,6 +292,10 @@ class Recorder:
     # --- writer thread ------------------------------------------------------------------------------------
     def _run(self) -> None:
         try:
+            if self.keep_previous is not None:
+                self.set_aside = [str(f) for f in set_aside_previous(self.path, self.keep_previous)]
+                if self.set_aside:
+                    log.info("recording: the previous run's files set aside as %s", ", ".join(self.set_aside))
             self._open_next()
             while True:
                 if not self._q:

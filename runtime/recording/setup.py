@@ -39,8 +39,11 @@ def recorder_for(
     clock_ns: Callable[[], int] = time.monotonic_ns,
     epoch_offset_ns: int | None = None,
     extra_metadata: dict[str, str] | None = None,
+    keep_previous: bool = True,
 ) -> Recorder:
-    """A recorder for ``cfg.record`` (not started, no taps installed). Raises RecordingError without mcap."""
+    """A recorder for ``cfg.record`` (not started, no taps installed). Raises RecordingError without mcap.
+    ``keep_previous``: set a previous run's files aside as ``[record] keep_previous`` says (the robot); False:
+    overwrite them (the simulators' per-episode dataset files, rewritten on a rerun)."""
     if sink_factory is None:
         from hdlrm.runtime.recording.mcap_file import mcap_sink_factory
 
@@ -56,4 +59,5 @@ def recorder_for(
         epoch_offset_ns=epoch_offset_ns,
         namespace=cfg.zenoh.namespace,
         metadata={**recording_metadata(cfg, policy), **(extra_metadata or {})},
+        keep_previous=r.keep_previous if keep_previous else None,
     )

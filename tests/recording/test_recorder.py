@@ -121,6 +121,82 @@ def test_rotation_by_time(tmp_path):
     assert all(p.messages[-1].log_time_ns - p.messages[0].log_time_ns < 10**9 for p in parts)
 
 
+def _record_run(path, marker, keep, **kw):
+    """One runtime start: a recording with ``keep_previous`` whose metadata names the run."""
+    with Recorder(path, mcap_sink_factory(), keep_previous=keep, metadata={"run": marker}, **kw) as rec:
+        for t, data in _scans(5):
+            rec.sample("scan", m.LaserScan, data, t)
+    assert rec.status()["state"] == "closed", rec.status()
+    return rec
+
+
+def _runs_of(folder):
+    return sorted(p.metadata["run"] for f in sorted(folder.glob("*.mcap")) for p in read_recording([f]))
+
+
+def test_a_restart_sets_the_previous_recording_aside_and_keeps_the_newest_runs(tmp_path):
+    path = tmp_path / "run.mcap"
+    for i in range(4):
+        rec = _record_run(path, f"r{i}", keep=2)
+        os.utime(path, (1_800_000_000 + i, 1_800_000_000 + i))  # distinct, ordered modification times
+    # the latest run at path, the two before it set aside, the oldest deleted
+    assert [p.metadata["run"] for p in read_recording([path])] == ["r3"]
+    prev = sorted(tmp_path.glob("run.prev-*.mcap"))
+    assert [p.name for p in prev] == ["run.prev-20270115T080001.000000Z.mcap", "run.prev-20270115T080002.000000Z.mcap"]
+    assert [[x.metadata["run"] for x in read_recording([f])] for f in prev] == [["r1"], ["r2"]]
+    assert rec.set_aside == [str(tmp_path / "run.prev-20270115T080002.000000Z.mcap")]
+    assert _runs_of(tmp_path) == ["r1", "r2", "r3"]
+
+
+def test_split_files_of_a_previous_run_are_set_aside_together(tmp_path):
+    path = tmp_path / "run.mcap"
+    _record_run(path, "a", keep=5, split_s=1e-9)  # every message opens a new file: run_0 ... run_4
+    (tmp_path / "run_notes.mcap").write_bytes(b"not ours")  # no index: not part of the recording
+    (tmp_path / "other.mcap").write_bytes(b"another recording")
+    _record_run(path, "b", keep=5)  # this run does not rotate
+    aside = sorted(tmp_path.glob("run.prev-*"))
+    assert len(aside) == 5 and all(f.name.split("_")[-1][:-5].isdigit() for f in aside)
+    base = aside[0].with_name(aside[0].name.rsplit("_", 1)[0] + ".mcap")  # not a file: its split files are
+    assert {x.metadata["run"] for x in read_recording([base])} == {"a"}  # (they still replay from the base name)
+    assert not list(tmp_path.glob("run_[0-9]*.mcap"))
+    assert (tmp_path / "run_notes.mcap").read_bytes() == b"not ours"
+    assert (tmp_path / "other.mcap").read_bytes() == b"another recording"
+
+
+def test_keep_previous_zero_overwrites_and_none_is_the_datasets_rewrite(tmp_path):
+    path = tmp_path / "run.mcap"
+    _record_run(path, "a", keep=0)
+    _record_run(path, "b", keep=0)
+    assert _runs_of(tmp_path) == ["b"]
+    _record_run(path, "c", keep=None)
+    assert _runs_of(tmp_path) == ["c"]
+
+
+def test_a_previous_run_that_cannot_be_set_aside_fails_the_recording_not_the_robot(tmp_path, monkeypatch):
+    path = tmp_path / "run.mcap"
+    _record_run(path, "a", keep=3)
+
+    def refuse(self, target):
+        raise PermissionError(13, "Permission denied", str(self))
+
+    monkeypatch.setattr(Path, "rename", refuse)  # (as a read-only log folder does; root is not bound by modes)
+    rec = Recorder(path, mcap_sink_factory(), keep_previous=3).start()
+    rec.sample("scan", m.LaserScan, next(iter(_scans(1)))[1], 0)
+    rec.close()
+    st = rec.status()
+    assert st["state"] == "failed" and "Permission denied" in st["error"]
+    assert [x.metadata["run"] for x in read_recording([path])] == ["a"]  # not overwritten
+
+
+def test_the_runtime_config_keeps_previous_runs_and_the_datasets_do_not(tmp_path):
+    from hdlrm.runtime.recording.setup import recorder_for
+
+    cfg = RuntimeConfig()
+    assert cfg.record.keep_previous == 5
+    assert recorder_for(cfg, None, sink_factory=mcap_sink_factory()).keep_previous == 5
+    assert recorder_for(cfg, None, sink_factory=mcap_sink_factory(), keep_previous=False).keep_previous is None
+
+
 def test_an_unwritable_path_stops_the_recording_not_the_robot(tmp_path):
     (tmp_path / "a_file").write_text("")
     rig = make_rig(tmp_path)

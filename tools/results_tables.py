@@ -10,6 +10,11 @@ mean over the sets (each set has the same episode count, so this is the pooled s
 PE, energy and time it weights each set alike, not each frame or success).
 ``grid``: the crowd grid (files METHOD_MODEL_nN_aA.json, as runs/s15/rungrid.sh writes them).
 ``crowdnav``: the grid's 5-people invisible-robot rows, in the layout of the CrowdNav comparison.
+``twin``: the shipped policy against another (its standard-DQN twin) on the same sets: folders of the shipped
+policy's sets, then the other's, in the same order (on_T / off_T in each; DWA's dwa_T from the shipped ones).
+
+    python tools/results_tables.py twin docs/results-data/shield/fresh docs/results-data/shield/fresh2 \\
+        docs/results-data/shield/twin/set1 docs/results-data/shield/twin/set2
 """
 
 from __future__ import annotations
@@ -21,9 +26,12 @@ from pathlib import Path
 from typing import Any
 
 TYPES = ["structured", "semi", "dynamic", "corridor", "hall", "maze"]
+#: file prefix -> row label. "twin": dqn_crowd_path.toml, the shipped config without HDLRM's additions (seed 2, as
+#: shipped); "older task": dqn_crowd.toml, the same without the path-distance input (seed 0)
 GRID_METHODS = [("hdlrm_shield", "HDLRM + shield"), ("hdlrm", "HDLRM (no shield)"),
-                ("dqnshield", "standard DQN + shield"), ("dqn", "standard DQN (no shield)"), ("dwa", "DWA + map"),
-                ("apf", "APF + map")]
+                ("dqnpathshield", "standard DQN twin + shield"), ("dqnpath", "standard DQN twin (no shield)"),
+                ("dqnshield", "standard DQN, older task + shield"), ("dqn", "standard DQN, older task (no shield)"),
+                ("dwa", "DWA + map"), ("apf", "APF + map")]
 
 
 def summary(path: Path) -> dict[str, Any]:
@@ -62,6 +70,32 @@ def table2(dirs: list[Path]) -> str:
                          f"| {pct(mean(rows, 'collision_rate_frames'), 3)} | {num(mean(rows, 'energy_j'), 1)} "
                          f"| {pct(mean(rows, 'collision_rate_episodes'))} | {pct(mean(rows, 'timeout_rate'))} "
                          f"| {num(mean(rows, 'time_to_goal_s'), 1)} |")
+    return "\n".join(lines)
+
+
+def twin(shipped: list[Path], other: list[Path]) -> str:
+    """Per type and held-out set: two policies' SR without and behind the shield (change), frame CR behind it
+    against DWA + map's, collision episodes without it, and how many of issue 12's type targets each meets."""
+    head = ("| env type | set | shipped: SR off -> on (change) | twin: SR off -> on (change) | frame CR on, shipped / "
+            "twin / DWA + map % | collision ep. off, shipped / twin % |\n|---|---|---|---|---|---|")
+    lines, met = [head], {"shipped": 0, "twin": 0}
+    for t in TYPES:
+        for k, (a_dir, b_dir) in enumerate(zip(shipped, other, strict=True)):
+            cells = []
+            crs = []
+            colls = []
+            dwa = summary(a_dir / f"dwa_{t}.json")
+            for name, d in (("shipped", a_dir), ("twin", b_dir)):
+                on, off = summary(d / f"on_{t}.json"), summary(d / f"off_{t}.json")
+                change = 100 * (on["success_rate"] - off["success_rate"])
+                met[name] += (change >= -1.0 - 1e-9) + (on["collision_rate_frames"] <= dwa["collision_rate_frames"])
+                cells.append(f"{pct(off['success_rate'])} -> {pct(on['success_rate'])} ({change:+.1f})")
+                crs.append(pct(on["collision_rate_frames"], 3))
+                colls.append(pct(off["collision_rate_episodes"]))
+            lines.append(f"| {t} | {k + 1} | {cells[0]} | {cells[1]} | {crs[0]} / {crs[1]} / "
+                         f"{pct(dwa['collision_rate_frames'], 3)} | {colls[0]} / {colls[1]} |")
+    n = 12 * len(shipped)
+    lines.append(f"| type targets met | | {met['shipped']} of {n} | {met['twin']} of {n} | | |")
     return "\n".join(lines)
 
 
@@ -109,11 +143,16 @@ def crowdnav(folder: Path) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("table", choices=["table2", "grid", "crowdnav"])
+    ap.add_argument("table", choices=["table2", "grid", "crowdnav", "twin"])
     ap.add_argument("folders", nargs="+", type=Path)
     a = ap.parse_args(argv)
     if a.table == "table2":
         print(table2(a.folders))
+    elif a.table == "twin":
+        if len(a.folders) % 2:
+            raise SystemExit("results_tables: twin takes the shipped policy's set folders, then the twin's, as many")
+        half = len(a.folders) // 2
+        print(twin(a.folders[:half], a.folders[half:]))
     elif a.table == "grid":
         print(grid(a.folders[0]))
     else:

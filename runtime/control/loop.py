@@ -502,14 +502,15 @@ class ControlLoop:
                 self.reject("scan", str(e), kind=kind)
                 return self._tapped(CycleResult(now, -1, 0.0, 0.0, 0.0, 0.0, [StopReason.BAD_SCAN]))
             reasons: list[str] = []
+            stamp_s = scan.header.stamp.to_sec()
             if ran_at - now > self.stale_s:
                 reasons.append(StopReason.STALE_SCAN)  # it sat in a queue (the loop was stalled)
-            elif self.inputs.use_header_stamps and self._stamp_stale(scan.header.stamp.to_sec()):
+            elif self.inputs.use_header_stamps and self._stamp_stale(stamp_s):
                 reasons.append(StopReason.STALE_SCAN)
             if n_invalid > self.inputs.scan_max_invalid_fraction * len(cleaned):
                 reasons.append(StopReason.INVALID_SCAN)
             self.last_scan_t = now
-            self._last_scan_stamp = scan.header.stamp.to_sec()
+            self._last_scan_stamp = stamp_s
             self.scans += 1
             self._zero_sent_for_stale = False
             if self._history_reset:
@@ -720,9 +721,7 @@ class ControlLoop:
         if not self.motors.bus_ok:
             reasons.append(StopReason.CAN_BUS)
         odom = self._current_odom()
-        # judged when the command goes out, not when the scan arrived: a scan that waited in a queue must not
-        # make odometry look fresh that is older than the stale period by the time the command is sent
-        if (odom_stop := self._odom_stop(odom, max(now, self.clock()))) is not None:
+        if (odom_stop := self._odom_stop(odom, now)) is not None:  # (judged again at the send, below)
             reasons.append(odom_stop)
         if self._stalled(now, odom):
             reasons.append(StopReason.STALL)
@@ -790,8 +789,13 @@ class ControlLoop:
         # the loop may have been paused (SIGSTOP, a long GC) while this cycle computed, before anything noticed
         # the gap: a command worked out from samples before a gap must not go out after it (it would drive
         # on stale data until the next cycle). Checked again here, as close to the send as the cycle allows.
-        if StopReason.STALL not in reasons and (self._note_activity(self.clock()) or self._stalled(now, odom)):
+        sent_at = self.clock()
+        if StopReason.STALL not in reasons and (self._note_activity(sent_at) or self._stalled(now, odom)):
             reasons.append(StopReason.STALL)
+        # odometry is judged when the command goes out, not only when the scan arrived: a scan that waited in a
+        # queue, or a long cycle, must not make odometry look fresh that is older than the stale period by now
+        if (odom_stop := self._odom_stop(odom, max(now, sent_at))) is not None and odom_stop not in reasons:
+            reasons.append(odom_stop)
         v, w = apply_stops(v_pol, w_pol, reasons)
         smoothed = False
         with self._state_lock:  # stops bypass the smoother: zero at once (v only, for a linear-only stop)

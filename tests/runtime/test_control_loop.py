@@ -87,7 +87,9 @@ def test_zenoh_runtime_end_to_end(tmp_path, key_style):
         expected = 0.4 / (2 * math.pi * r.wheel_radius_m) * r.gear_ratio
         try:
             feeding.set()
-            goal_pub.put(goal_msg(5.0, 0.0))
+            # a sample put before the peer has learnt of the runtime's subscriber is lost (zenoh delivers to the
+            # routes it knows): the goal is put again until the runtime holds one (seen once in ~6 loaded runs)
+            assert wait_until(lambda: (goal_pub.put(goal_msg(5.0, 0.0)), rt.loop.goal is not None)[1], 10.0)
             # the shipped default smooths: 0.1 m/s more per 0.1 s control period (1 m/s^2), so the first
             # commands ramp up and the policy's 0.4 m/s is reached a few periods later
             assert wait_until(lambda: (nodes.process(), nodes.axes[0].input_vel)[1], 10.0)

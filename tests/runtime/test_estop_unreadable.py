@@ -130,7 +130,8 @@ def test_runtime_engages_on_unreadable_estop_over_zenoh(tmp_path, key_style):
         scan_pub, odom_pub = sensor.publisher("scan", m.LaserScan), sensor.publisher("odom", m.Odometry)
         estop_pub, goal_pub = operator.publisher("estop", m.Bool), operator.publisher("goal_pose", m.PoseStamped)
         with Feeder(lambda: (odom_pub.put(odom_msg()), scan_pub.put(scan_msg()))):
-            goal_pub.put(goal_msg(5.0, 0.0))
+            # put again until held: a sample put before zenoh has the route to the runtime's subscriber is lost
+            assert wait_until(lambda: (goal_pub.put(goal_msg(5.0, 0.0)), run.rt.loop.goal is not None)[1], 10.0)
             assert wait_until(lambda: (run.process(), run.forward_rev_s() > 0.1)[1], 10.0)
             estop_pub.put_bytes(b"\x00\x01\x00\x00\x02")  # not a boolean
             assert wait_until(lambda: (run.process(), run.rt.loop.estop_active)[1])

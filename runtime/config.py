@@ -372,7 +372,8 @@ class RecordConfig:
     queue_items: int = _ranged(20_000, 100, 10_000_000)
     #: A restart must not overwrite the recording of the failure it restarts from: files a previous run left
     #: at ``path`` are renamed to <stem>.prev-<UTC time>[_<i>].mcap first, and the newest this many previous
-    #: runs are kept (older ones deleted, so a crash loop cannot fill the disk; 0 = overwrite as before).
+    #: runs are kept (older ones deleted, so a crash loop cannot fill the disk). 0 = overwrite (runs set aside
+    #: earlier are left alone).
     keep_previous: int = _ranged(5, 0, 10_000)
 
 

@@ -86,13 +86,18 @@ def set_aside_previous(path: Path, keep: int) -> list[Path]:
     """Before a recording starts at ``path``: the files a previous run left there are renamed to
     ``<stem>.prev-<UTC time of the newest one's modification>[_<i>]<suffix>``, so that a restart (systemd's
     Restart=) keeps the recording of the failure it restarts from instead of overwriting it. Of the previous
-    runs set aside so, only the newest ``keep`` stay; older ones are deleted (a crash loop must not fill the disk;
-    ``keep = 0``: the previous files are deleted, the old overwrite). Returns the new paths. OSError propagates
-    (the recorder then fails, the robot drives on)."""
+    runs set aside so, only the newest ``keep`` stay; older ones are deleted (a crash loop must not fill the
+    disk). ``keep = 0``: the files at ``path`` are deleted (an overwrite; split files of a longer run do not
+    linger) and runs set aside earlier are left alone. Returns the new paths. OSError propagates (the recorder
+    then fails, the robot drives on)."""
     current = ([path] if path.is_file() else []) + split_files(path)  # (this run may rotate when that did not)
+    if keep == 0:
+        for f in current:
+            f.unlink()
+        return []
     suffix = path.suffix or ".mcap"
     moved: list[Path] = []
-    if current and keep > 0:
+    if current:
         newest = max(f.stat().st_mtime for f in current)
         stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime(newest)) + f"{newest % 1:.6f}"[1:] + "Z"
         tag, k = f"{path.stem}.prev-{stamp}", 1
@@ -103,13 +108,10 @@ def set_aside_previous(path: Path, keep: int) -> list[Path]:
             new = path.with_name(f"{tag}{index}{suffix}")
             f.rename(new)
             moved.append(new)
-    elif current:
-        for f in current:
-            f.unlink()
     # previous runs: <stem>.prev-<stamp>[-k][_<i>]<suffix>, grouped by stamp; the newest `keep` stay
     prefix = f"{path.stem}.prev-"
     runs: dict[str, list[Path]] = {}
-    for f in path.parent.iterdir() if path.parent.is_dir() else ():
+    for f in path.parent.iterdir():
         if f.name.startswith(prefix) and f.suffix == suffix and f.is_file():
             runs.setdefault(f.name[len(prefix): -len(suffix)].split("_")[0], []).append(f)
     for old in sorted(runs)[: max(len(runs) - keep, 0)]:
@@ -152,12 +154,12 @@ class Recorder:
         epoch_offset_ns: int | None = None,
         namespace: str = "",
         metadata: Mapping[str, str] | None = None,
-        keep_previous: int | None = None,
+        keep_previous: int = 0,
     ):
-        """``keep_previous``: None, files at ``path`` are overwritten (the simulators' datasets, rewritten on a
-        rerun); a count, what a previous run left there is set aside first and that many previous runs are
-        kept (:func:`set_aside_previous`; the runtime's ``[record] keep_previous``)."""
-        if keep_previous is not None and keep_previous < 0:
+        """``keep_previous``: what a previous run left at ``path`` is set aside first and that many previous
+        runs are kept (:func:`set_aside_previous`; the runtime's ``[record] keep_previous``); 0: it is
+        overwritten (the simulators' datasets, rewritten on a rerun)."""
+        if keep_previous < 0:
             raise RecordingError("record keep_previous must be >= 0")
         if max_bytes < 0 or split_s < 0 or not math.isfinite(split_s):
             raise RecordingError("record max size and split period must be >= 0")
@@ -292,10 +294,9 @@ class Recorder:
     # --- writer thread ------------------------------------------------------------------------------------
     def _run(self) -> None:
         try:
-            if self.keep_previous is not None:
-                self.set_aside = [str(f) for f in set_aside_previous(self.path, self.keep_previous)]
-                if self.set_aside:
-                    log.info("recording: the previous run's files set aside as %s", ", ".join(self.set_aside))
+            self.set_aside = [str(f) for f in set_aside_previous(self.path, self.keep_previous)]
+            if self.set_aside:
+                log.info("recording: the previous run's files set aside as %s", ", ".join(self.set_aside))
             self._open_next()
             while True:
                 if not self._q:

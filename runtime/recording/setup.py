@@ -39,11 +39,11 @@ def recorder_for(
     clock_ns: Callable[[], int] = time.monotonic_ns,
     epoch_offset_ns: int | None = None,
     extra_metadata: dict[str, str] | None = None,
-    keep_previous: bool = True,
+    keep_previous: int | None = None,
 ) -> Recorder:
     """A recorder for ``cfg.record`` (not started, no taps installed). Raises RecordingError without mcap.
-    ``keep_previous``: set a previous run's files aside as ``[record] keep_previous`` says (the robot); False:
-    overwrite them (the simulators' per-episode dataset files, rewritten on a rerun)."""
+    ``keep_previous``: previous runs kept at the path (:class:`Recorder`); None: ``[record] keep_previous`` (the
+    robot); 0: overwrite (the simulators' per-episode dataset files, rewritten on a rerun)."""
     if sink_factory is None:
         from hdlrm.runtime.recording.mcap_file import mcap_sink_factory
 
@@ -59,5 +59,5 @@ def recorder_for(
         epoch_offset_ns=epoch_offset_ns,
         namespace=cfg.zenoh.namespace,
         metadata={**recording_metadata(cfg, policy), **(extra_metadata or {})},
-        keep_previous=r.keep_previous if keep_previous else None,
+        keep_previous=r.keep_previous if keep_previous is None else keep_previous,
     )

@@ -92,7 +92,7 @@ class EpisodeRecording:
             extra_metadata={"env_type": sc.env_type, "seed": str(sc.seed),
                             "dynamic_objects": str(self.dynamic_objects),
                             "clock": "monotonic" if clock_ns is None else "simulation"},
-            keep_previous=False,  # one file per scenario: a rerun of the dataset rewrites it
+            keep_previous=0,  # one file per scenario: a rerun of the dataset rewrites it
             **recorder_kw,
         )
         self.frames = 0

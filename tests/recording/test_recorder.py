@@ -163,13 +163,14 @@ def test_split_files_of_a_previous_run_are_set_aside_together(tmp_path):
     assert (tmp_path / "other.mcap").read_bytes() == b"another recording"
 
 
-def test_keep_previous_zero_overwrites_and_none_is_the_datasets_rewrite(tmp_path):
+def test_keep_previous_zero_overwrites_and_leaves_runs_set_aside_before(tmp_path):
     path = tmp_path / "run.mcap"
-    _record_run(path, "a", keep=0)
-    _record_run(path, "b", keep=0)
-    assert _runs_of(tmp_path) == ["b"]
-    _record_run(path, "c", keep=None)
-    assert _runs_of(tmp_path) == ["c"]
+    _record_run(path, "a", keep=2)
+    _record_run(path, "b", keep=2)  # a set aside
+    _record_run(path, "c", keep=0, split_s=1e-9)  # b deleted; c in split files
+    _record_run(path, "d", keep=0)  # c's split files deleted, not left beside d
+    assert _runs_of(tmp_path) == ["a", "d"]
+    assert not list(tmp_path.glob("run_[0-9]*.mcap"))
 
 
 def test_a_previous_run_that_cannot_be_set_aside_fails_the_recording_not_the_robot(tmp_path, monkeypatch):
@@ -194,7 +195,7 @@ def test_the_runtime_config_keeps_previous_runs_and_the_datasets_do_not(tmp_path
     cfg = RuntimeConfig()
     assert cfg.record.keep_previous == 5
     assert recorder_for(cfg, None, sink_factory=mcap_sink_factory()).keep_previous == 5
-    assert recorder_for(cfg, None, sink_factory=mcap_sink_factory(), keep_previous=False).keep_previous is None
+    assert recorder_for(cfg, None, sink_factory=mcap_sink_factory(), keep_previous=0).keep_previous == 0
 
 
 def test_an_unwritable_path_stops_the_recording_not_the_robot(tmp_path):

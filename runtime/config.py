@@ -517,9 +517,7 @@ class RuntimeConfig:
             raise ConfigError(f"zenoh.config_file '{z.config_file}' {what}")
         for name in ("connect", "listen"):
             for ep in getattr(z, name):
-                if "/" not in ep:
-                    raise ConfigError(f"zenoh.{name} endpoint '{ep}' is not of the form proto/address")
-                bad = endpoint_error(ep)  # a port above 65535: connect retried it forever
+                bad = endpoint_error(ep)  # no proto/, or a port above 65535: connect retried it forever
                 if bad is not None:
                     raise ConfigError(f"zenoh.{name} endpoint {bad}")
         if 0 < k.control_period_s < MIN_CONTROL_PERIOD_S:

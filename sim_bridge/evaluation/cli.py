@@ -26,7 +26,7 @@ from hdlrm.runtime.control.shield import ShieldedPolicy, ShieldParams, params_fr
 from hdlrm.runtime.policies.base import Policy, load_policy
 from hdlrm.runtime.registry import SIM_BACKENDS, load
 from hdlrm.sim_bridge.fast.guidance import GUIDANCE_MODES, SimGuidance, SimGuidanceConfig, for_model
-from hdlrm.sim_bridge.fast.vec_env import MAX_EVAL_SEED, VecNavSim, episode_seed, eval_seed_error  # noqa: F401
+from hdlrm.sim_bridge.fast.vec_env import VecNavSim, episode_seed, eval_seed_error
 from hdlrm.sim_bridge.task.metrics import EpisodeRecord, format_table, min_ped_distance, summarise
 from hdlrm.sim_bridge.worlds import ENV_TYPES, Scenario, WorldConfig, default_config
 
@@ -281,10 +281,6 @@ def make_eval_policy(spec: str, env_type: str, shield: bool = False) -> Policy:
     return policy
 
 
-#: The largest ``--seed``: the simulators keep scenario seeds (1e6 + S + k, k also counting the episodes a
-#: vectorised simulator starts past the last one it needs) in int64 arrays; 2**62 leaves that headroom.
-
-
 def argument_error(args: argparse.Namespace) -> str | None:
     """What is wrong with the command line before anything runs (one line), or None.
 
@@ -295,8 +291,8 @@ def argument_error(args: argparse.Namespace) -> str | None:
         return "--episodes must be >= 1"
     if args.n_envs < 1:
         return "--n-envs must be >= 1"
-    if eval_seed_error(args.seed) is not None:
-        return eval_seed_error(args.seed)
+    if (seed_error := eval_seed_error(args.seed)) is not None:
+        return seed_error
     if args.record is not None and args.backend != "loop":
         return "--record needs --backend loop (the runtime path that makes the messages)"
     if args.record is not None and args.record.exists() and not args.record.is_dir():

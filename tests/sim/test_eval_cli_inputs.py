@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from hdlrm.sim_bridge.evaluation.cli import MAX_EVAL_SEED
 from hdlrm.sim_bridge.evaluation.cli import main as eval_main
+from hdlrm.sim_bridge.fast.vec_env import MAX_EVAL_SEED
 from hdlrm.sim_bridge.task.metrics import format_table
 from hdlrm.sim_bridge.worlds import EVAL_SEED_OFFSET
 

@@ -26,10 +26,14 @@ from typing import Any
 from hdlrm.runtime.contract import config_loader
 from hdlrm.runtime.contract.errors import ConfigError
 
+#: seeds lie in [0, MAX_SEEDS)
+MAX_SEEDS = 1_000_000
+
 
 def parse_seeds(text: str) -> list[int]:
-    """``"0-4"``, ``"0,2,5"`` or ``"1-3,7"`` -> sorted unique seeds."""
+    """``"0-4"``, ``"0,2,5"`` or ``"1-3,7"`` -> sorted unique seeds, each in [0, MAX_SEEDS)."""
     seeds: set[int] = set()
+    in_range = True
     try:
         for part in text.split(","):
             part = part.strip()
@@ -37,16 +41,16 @@ def parse_seeds(text: str) -> list[int]:
                 lo, hi = (int(x) for x in part.split("-", 1))
                 if hi < lo:
                     raise ValueError
-                if hi >= 1_000_000:  # checked before the range is built (0-99999999 ate the memory)
-                    seeds.add(hi)
-                    continue
+                if lo < 0 or hi >= MAX_SEEDS:  # before the range is built (0-99999999 ate the memory)
+                    in_range = False
+                    break
                 seeds.update(range(lo, hi + 1))
             elif part:
                 seeds.add(int(part))
     except ValueError:
         raise ConfigError(f"--seeds: expected e.g. 0-4 or 0,2,5, got {text!r}") from None
-    if not seeds or min(seeds) < 0 or max(seeds) >= 1_000_000:
-        raise ConfigError(f"--seeds: seeds must lie in [0, 1000000), got {text!r}")
+    if not in_range or not seeds or min(seeds) < 0 or max(seeds) >= MAX_SEEDS:
+        raise ConfigError(f"--seeds: seeds must lie in [0, {MAX_SEEDS}), got {text!r}")
     return sorted(seeds)
 
 
